@@ -1,0 +1,41 @@
+"""covrl simulator protocol: codec, key expressions, errors, versions, spaces, Zenoh client.
+
+The wire specification is ``PROTOCOL.md`` beside this file.
+"""
+
+from protocol.codec import ALLOWED_DTYPES, decode, decode_map, encode
+from protocol.errors import (
+    CLIENT_ERROR_CODES,
+    ERROR_CODES,
+    ProtocolError,
+    RequestTimeout,
+    SimulatorLost,
+    SimulatorUnreachable,
+)
+from protocol.keys import (
+    CLIENT_TOKEN_ALL,
+    SIM_TOKEN_ALL,
+    client_id_from_token,
+    client_token,
+    op_from_rpc_key,
+    rpc_key,
+    rpc_queryable,
+    sim_id_from_token,
+    sim_token,
+    stream_all,
+    stream_key,
+    validate_id,
+)
+from protocol.spaces import box, discrete, validate_space
+from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible, parse_version
+
+__all__ = [
+    "ALLOWED_DTYPES", "decode", "decode_map", "encode",
+    "CLIENT_ERROR_CODES", "ERROR_CODES", "ProtocolError", "RequestTimeout", "SimulatorLost",
+    "SimulatorUnreachable",
+    "CLIENT_TOKEN_ALL", "SIM_TOKEN_ALL", "client_id_from_token", "client_token",
+    "op_from_rpc_key", "rpc_key", "rpc_queryable", "sim_id_from_token", "sim_token",
+    "stream_all", "stream_key", "validate_id",
+    "box", "discrete", "validate_space",
+    "CAPABILITIES", "PROTOCOL_VERSION", "check_compatible", "parse_version",
+]

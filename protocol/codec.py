@@ -1,0 +1,126 @@
+"""MessagePack codec with NumPy arrays (PROTOCOL.md sections 1 and 3).
+
+``encode`` packs any msgpack-able value; NumPy arrays become Array maps
+``{"dtype": "<f4", "shape": [...], "data": <raw C-order bytes>}`` and NumPy scalars become
+native numbers. ``decode`` turns every map with exactly the keys ``dtype``, ``shape`` and
+``data`` back into an ``np.ndarray``, validating it.
+
+Decoded arrays are zero-copy, **read-only** views on the received bytes
+(``np.frombuffer``); call ``.copy()`` (or ``np.array(a)``) before writing into one.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from protocol.errors import ProtocolError
+
+# NumPy type strings allowed in an Array (explicit byte order, PROTOCOL.md section 3).
+ALLOWED_DTYPES: tuple[str, ...] = (
+    "|b1", "|u1", "|i1", "<i2", "<u2", "<i4", "<u4", "<i8", "<u8", "<f4", "<f8",
+)
+_DTYPES: dict[str, np.dtype] = {name: np.dtype(name) for name in ALLOWED_DTYPES}
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+
+
+def _default(obj: Any) -> Any:
+    """msgpack hook for the types it does not know: NumPy arrays and scalars."""
+    if isinstance(obj, np.ndarray):
+        dtype = obj.dtype
+        if dtype.byteorder == ">":  # big-endian input: the wire is little-endian
+            dtype = dtype.newbyteorder("<")
+            obj = obj.astype(dtype)
+        name = dtype.str
+        if name not in _DTYPES:
+            raise TypeError(
+                f"cannot encode an array of dtype {obj.dtype} ({name!r}): the protocol allows "
+                f"{', '.join(ALLOWED_DTYPES)}; convert it first, e.g. a.astype(np.float32)"
+            )
+        if not obj.flags.c_contiguous:
+            obj = np.ascontiguousarray(obj)
+        # A memoryview is packed as msgpack bin without an extra copy.
+        return {"dtype": name, "shape": list(obj.shape), "data": memoryview(obj)}
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot encode an object of type {type(obj).__name__}: {obj!r:.100}")
+
+
+def encode(obj: Any) -> bytes:
+    """Encode a value as one MessagePack value (``bin`` for bytes, ``str`` for text).
+
+    :param obj: dicts, lists/tuples, str, bytes, int, float, bool, None, NumPy arrays of an
+        allowed dtype (:data:`ALLOWED_DTYPES`; big-endian arrays are converted) and NumPy scalars
+    :return: the encoded bytes
+    :raises TypeError: for an object or array dtype the protocol cannot carry
+    """
+    return msgpack.packb(obj, default=_default, use_bin_type=True)
+
+
+def _bad_array(obj: dict, reason: str) -> ProtocolError:
+    shown = {k: (f"<{len(v)} bytes>" if k == "data" and isinstance(v, bytes) else v)
+             for k, v in obj.items()}
+    return ProtocolError("bad_request", f"malformed Array {shown!r:.200}: {reason}")
+
+
+def _object_hook(obj: dict) -> Any:
+    """msgpack hook: turn Array maps into validated NumPy arrays, leave other maps alone."""
+    if len(obj) != 3 or obj.keys() != _ARRAY_KEYS:
+        return obj
+    name, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    dtype = _DTYPES.get(name) if isinstance(name, str) else None
+    if dtype is None:
+        raise _bad_array(obj, f"dtype must be one of {', '.join(ALLOWED_DTYPES)}")
+    if not isinstance(shape, list) or not all(
+        type(dim) is int and dim >= 0 for dim in shape
+    ):
+        raise _bad_array(obj, "shape must be a list of non-negative integers")
+    if not isinstance(data, bytes):
+        raise _bad_array(obj, "data must be msgpack bin (raw bytes)")
+    expected = math.prod(shape) * dtype.itemsize
+    if len(data) != expected:
+        raise _bad_array(
+            obj,
+            f"data is {len(data)} bytes, shape {shape} of {name} needs exactly {expected}",
+        )
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def decode(data: bytes | bytearray | memoryview) -> Any:
+    """Decode one MessagePack value, turning Array maps into NumPy arrays.
+
+    :param data: the encoded bytes (exactly one MessagePack value)
+    :return: the decoded value; arrays are read-only views on ``data``
+    :raises ProtocolError: code ``bad_request`` when ``data`` is not exactly one MessagePack
+        value (with string map keys) or holds a malformed Array
+    """
+    try:
+        return msgpack.unpackb(data, raw=False, object_hook=_object_hook)
+    except ProtocolError:
+        raise
+    except Exception as exc:  # msgpack raises several types (ExtraData, ValueError, ...)
+        raise ProtocolError(
+            "bad_request",
+            f"payload is not a valid MessagePack value ({type(exc).__name__}: {exc}); "
+            "send one MessagePack map encoded with bin for bytes and str for text",
+        ) from None
+
+
+def decode_map(data: bytes | bytearray | memoryview, what: str = "request") -> dict[str, Any]:
+    """Decode a payload that must be a MessagePack map (every request and reply is one).
+
+    :param data: the encoded bytes
+    :param what: what the payload is, for the error message (e.g. ``"step request"``)
+    :return: the decoded map
+    :raises ProtocolError: code ``bad_request`` when the payload is not valid or not a map
+    """
+    obj = decode(data)
+    if not isinstance(obj, dict):
+        raise ProtocolError(
+            "bad_request",
+            f"the {what} must be a MessagePack map, got {type(obj).__name__}: {obj!r:.100}",
+        )
+    return obj
