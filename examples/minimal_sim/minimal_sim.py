@@ -1,0 +1,700 @@
+#!/usr/bin/env python3
+"""A complete covrl simulator in one file, written from ``protocol/PROTOCOL.md`` alone.
+
+It imports nothing from the covrl project: only Zenoh, msgpack, NumPy and the standard
+library. It exists to show that the protocol page is enough to build a simulator that
+covrl's trainers can use, and it passes ``covrl conformance``. Read it top to bottom:
+
+1. wire format: MessagePack payloads and the Array map (PROTOCOL.md sections 1, 3 and 5)
+2. the coverage world: layouts, sensing, coverage, the ``paper`` observation and reward (section 7)
+3. sessions: settings, ``reset`` and ``step`` with autoreset (sections 4.2 to 4.4)
+4. the server: the Zenoh queryable, liveliness tokens, the operations (sections 2, 4 and 8)
+
+The rules are plain Python on a grid (no physics engine). The stream of section 6 is optional
+and left out, so the ``stream`` capability is not announced.
+
+Run it, then check it::
+
+    python examples/minimal_sim/minimal_sim.py --listen tcp/127.0.0.1:7448
+    covrl conformance --connect tcp/127.0.0.1:7448
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import re
+import secrets
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+import zenoh
+
+PROTOCOL_VERSION = "1.0.0"
+SIMULATOR_NAME = "minimal_sim"
+SIMULATOR_VERSION = "1.0.0"
+# The optional features of section 4.1 this simulator implements.
+CAPABILITIES = ["autoreset", "scenarios", "seeding"]
+OBSERVATION_PRESETS = ["paper"]
+REWARD_PRESETS = ["paper"]
+
+# Actions of section 7: 0 east, 1 west, 2 north, 3 south, as (dx, dy).
+MOVES = [(1, 0), (-1, 0), (0, 1), (0, -1)]
+# The 8 rays, counter-clockwise from east: E, NE, N, NW, W, SW, S, SE.
+RAYS = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)]
+
+ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+CLOSED_MEMORY_SECONDS = 3600.0  # section 4.5: remember closed session ids for an hour
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. Wire format
+# ---------------------------------------------------------------------------------------------
+
+
+class ProtocolError(Exception):
+    """A request that fails: becomes the Error map ``{"code", "message"}`` of section 5.
+
+    :param code: one of the error codes of PROTOCOL.md section 5
+    :param message: what went wrong and what to do, for people
+    """
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+# The Array dtypes of section 3 (NumPy type strings with explicit byte order).
+ARRAY_DTYPES = {"|b1", "|u1", "|i1", "<i2", "<u2", "<i4", "<u4", "<i8", "<u8", "<f4", "<f8"}
+ARRAY_KEYS = {"dtype", "shape", "data"}
+
+
+def array_to_wire(array: np.ndarray) -> dict:
+    """Encode a NumPy array as the Array map ``{"dtype", "shape", "data"}`` of section 3."""
+    array = np.ascontiguousarray(array)
+    if array.dtype.byteorder == ">":  # the wire is little-endian
+        array = array.astype(array.dtype.newbyteorder("<"))
+    return {"dtype": array.dtype.str, "shape": list(array.shape), "data": array.tobytes()}
+
+
+def array_from_wire(value: dict) -> np.ndarray:
+    """Decode an Array map, rejecting a bad dtype, shape or data length with ``bad_request``."""
+    dtype, shape, data = value["dtype"], value["shape"], value["data"]
+    if dtype not in ARRAY_DTYPES:
+        raise ProtocolError("bad_request", f"Array dtype {dtype!r} is not one of {sorted(ARRAY_DTYPES)}")
+    if not isinstance(shape, list) or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape):
+        raise ProtocolError("bad_request", f"Array shape must be a list of non-negative ints, got {shape!r}")
+    if not isinstance(data, bytes):
+        raise ProtocolError("bad_request", "Array data must be MessagePack bin")
+    expected = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    if len(data) != expected:
+        raise ProtocolError("bad_request", f"Array data is {len(data)} bytes, shape {shape} of {dtype} needs {expected}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def from_wire(value: Any) -> Any:
+    """Turn every Array map inside a decoded MessagePack value into a NumPy array."""
+    if isinstance(value, dict):
+        if set(value) == ARRAY_KEYS:
+            return array_from_wire(value)
+        return {key: from_wire(item) for key, item in value.items()}
+    if isinstance(value, list):
+        return [from_wire(item) for item in value]
+    return value
+
+
+def to_wire(value: Any) -> Any:
+    """Turn every NumPy array or scalar inside a reply into MessagePack-ready values."""
+    if isinstance(value, np.ndarray):
+        return array_to_wire(value)
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {key: to_wire(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_wire(item) for item in value]
+    return value
+
+
+def encode(value: Any) -> bytes:
+    """Encode a reply as one MessagePack value (``bin`` for bytes, ``str`` for text)."""
+    return msgpack.packb(to_wire(value), use_bin_type=True)
+
+
+def decode_request(payload: bytes, max_request_bytes: int) -> dict:
+    """Decode a request payload: ``too_large``, then ``bad_request`` unless it is a map."""
+    if len(payload) > max_request_bytes:
+        raise ProtocolError("too_large", f"request is {len(payload)} bytes, this simulator accepts at most {max_request_bytes}")
+    try:
+        request = msgpack.unpackb(payload, raw=False)
+    except Exception as exc:  # msgpack raises several exception types on bad input
+        raise ProtocolError("bad_request", f"payload is not one MessagePack value ({type(exc).__name__}: {exc}); send a MessagePack map") from None
+    if not isinstance(request, dict):
+        raise ProtocolError("bad_request", f"request must be a MessagePack map, got {type(request).__name__}")
+    return from_wire(request)
+
+
+def require(request: dict, key: str, kind: type | tuple[type, ...], allow_none: bool = False) -> Any:
+    """Return ``request[key]``, raising ``bad_request`` when it is missing or of the wrong type."""
+    if key not in request:
+        raise ProtocolError("bad_request", f"request is missing the field {key!r}")
+    value = request[key]
+    if value is None and allow_none:
+        return None
+    wrong_bool = isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,))
+    if not isinstance(value, kind) or wrong_bool:
+        raise ProtocolError("bad_request", f"field {key!r} has the wrong type {type(value).__name__}")
+    return value
+
+
+def require_id(request: dict, key: str) -> str:
+    """Return the id in ``request[key]``; ids are 1 to 64 characters of ``[A-Za-z0-9_.-]``."""
+    value = require(request, key, str)
+    if not ID_PATTERN.match(value):
+        raise ProtocolError("bad_request", f"{key} {value!r} is not an id (1 to 64 characters of [A-Za-z0-9_.-])")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. The coverage world (section 7)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Layout:
+    """One grid layout: the Scenario map of section 3 as a Python object."""
+
+    width: int
+    height: int
+    start: tuple[int, int]
+    obstacles: frozenset[tuple[int, int]]
+
+    def to_scenario(self) -> dict:
+        """The Scenario map ``{"width", "height", "start", "obstacles"}`` (obstacles sorted)."""
+        return {
+            "width": self.width,
+            "height": self.height,
+            "start": list(self.start),
+            "obstacles": [list(cell) for cell in sorted(self.obstacles)],
+        }
+
+    def inside(self, x: int, y: int) -> bool:
+        """Whether cell ``(x, y)`` lies on the grid."""
+        return 0 <= x < self.width and 0 <= y < self.height
+
+    def free(self, x: int, y: int) -> bool:
+        """Whether cell ``(x, y)`` lies on the grid and holds no obstacle."""
+        return self.inside(x, y) and (x, y) not in self.obstacles
+
+
+def window(x: int, y: int) -> list[tuple[int, int]]:
+    """The 3x3 window of cells centred on ``(x, y)`` (some may lie off the grid)."""
+    return [(x + dx, y + dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+
+
+def coverable_cells(layout: Layout) -> set[tuple[int, int]]:
+    """Free cells whose 3x3 window holds a cell reachable from the start with the 4 moves."""
+    reachable = {layout.start}
+    frontier = [layout.start]
+    while frontier:  # breadth-first flood fill through free cells
+        x, y = frontier.pop()
+        for dx, dy in MOVES:
+            cell = (x + dx, y + dy)
+            if layout.free(*cell) and cell not in reachable:
+                reachable.add(cell)
+                frontier.append(cell)
+    return {cell for r in reachable for cell in window(*r) if layout.free(*cell)}
+
+
+def random_layout(rng: np.random.Generator, width: int, height: int, obstacles: int, completable: bool) -> Layout:
+    """Draw a layout with the paper's rule: a uniform start, then obstacles one by one.
+
+    Obstacles are drawn uniformly among the free cells other than the start, never repeating.
+    A layout whose start has no free 4-neighbour is redrawn, and with ``completable`` one
+    where some free cell is not coverable.
+    """
+    for _ in range(100_000):
+        start_index = int(rng.integers(width * height))
+        start = (start_index % width, start_index // width)
+        candidates = [(x, y) for y in range(height) for x in range(width) if (x, y) != start]
+        picks = rng.choice(len(candidates), size=obstacles, replace=False)
+        layout = Layout(width, height, start, frozenset(candidates[int(i)] for i in picks))
+        if not any(layout.free(start[0] + dx, start[1] + dy) for dx, dy in MOVES):
+            continue
+        if completable:
+            free_count = width * height - obstacles
+            if len(coverable_cells(layout)) != free_count:
+                continue
+        return layout
+    raise ProtocolError("internal", f"no acceptable layout found for {width}x{height} with {obstacles} obstacles; use fewer obstacles")
+
+
+def parse_scenario(scenario: Any, width: int, height: int) -> Layout:
+    """Check a Scenario map against the session's grid; raise ``invalid_settings`` if malformed."""
+
+    def cell(value: Any, what: str) -> tuple[int, int]:
+        ok = isinstance(value, list) and len(value) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        if not ok or not (0 <= value[0] < width and 0 <= value[1] < height):
+            raise ProtocolError("invalid_settings", f"scenario {what} {value!r} is not a cell [x, y] of the {width}x{height} grid")
+        return (value[0], value[1])
+
+    if not isinstance(scenario, dict):
+        raise ProtocolError("invalid_settings", "a scenario must be a map {width, height, start, obstacles}")
+    if scenario.get("width") != width or scenario.get("height") != height:
+        raise ProtocolError(
+            "invalid_settings",
+            f"scenario is {scenario.get('width')}x{scenario.get('height')} but the session grid is {width}x{height}; "
+            "set the width and height settings to the scenarios' size",
+        )
+    start = cell(scenario.get("start"), "start")
+    obstacle_list = scenario.get("obstacles")
+    if not isinstance(obstacle_list, list):
+        raise ProtocolError("invalid_settings", "scenario obstacles must be a list of [x, y] cells")
+    obstacles = [cell(value, "obstacle") for value in obstacle_list]
+    if len(set(obstacles)) != len(obstacles):
+        raise ProtocolError("invalid_settings", "scenario repeats an obstacle cell")
+    if start in obstacles:
+        raise ProtocolError("invalid_settings", f"scenario start {list(start)} is on an obstacle")
+    return Layout(width, height, start, frozenset(obstacles))
+
+
+class Environment:
+    """One coverage environment: a robot on a grid, the ``paper`` observation and reward."""
+
+    def __init__(self, max_steps: int, initial_coverage: str) -> None:
+        self.max_steps = max_steps
+        self.initial_coverage = initial_coverage
+        self.layout: Layout | None = None  # None until the first reset
+        self.ended = False
+
+    def reset(self, layout: Layout) -> None:
+        """Start an episode on ``layout``: the robot at the start, only the start (or its window) covered."""
+        self.layout = layout
+        self.position = layout.start
+        self.coverable = len(coverable_cells(layout))
+        self.covered: set[tuple[int, int]] = set()
+        self.cover([layout.start] if self.initial_coverage == "start" else window(*layout.start))
+        self.collided = False
+        self.length = 0
+        self.episode_return = 0.0
+        self.ended = False
+
+    def cover(self, cells: list[tuple[int, int]]) -> None:
+        """Mark the free cells among ``cells`` covered (obstacle cells never count)."""
+        self.covered.update(cell for cell in cells if self.layout.free(*cell))
+
+    def step(self, action: int) -> tuple[float, bool, bool]:
+        """Move once; return ``(reward, terminated, truncated)``."""
+        layout = self.layout
+        dx, dy = MOVES[action]
+        target = (self.position[0] + dx, self.position[1] + dy)
+        self.collided = layout.inside(*target) and target in layout.obstacles
+        if layout.free(*target):
+            self.position = target  # off the grid or into an obstacle: the robot stays
+        before = len(self.covered)
+        if not self.collided:
+            self.cover(window(*self.position))
+        success = not self.collided and len(self.covered) == self.coverable
+        reward = -0.1 + 0.1 * (len(self.covered) - before) + (-10.0 if self.collided else 0.01) + (10.0 if success else 0.0)
+        self.length += 1
+        self.episode_return += reward
+        terminated = self.collided or success
+        truncated = not terminated and self.length >= self.max_steps
+        self.ended = terminated or truncated
+        return reward, terminated, truncated
+
+    def observation(self) -> np.ndarray:
+        """The ``paper`` observation: scaled position, the 8 ray readings, the covered fraction."""
+        layout, (x, y) = self.layout, self.position
+        rays = [1.0 if layout.inside(x + dx, y + dy) and (x + dx, y + dy) in layout.obstacles else 0.0 for dx, dy in RAYS]
+        covered = len(self.covered) / (layout.width * layout.height)
+        return np.array([x / (layout.width - 1), y / (layout.height - 1), *rays, covered], dtype=np.float32)
+
+
+OBSERVATION_SPACE = {
+    "type": "box",
+    "shape": [11],
+    "dtype": "<f4",
+    "low": np.zeros(11, dtype=np.float32),
+    "high": np.ones(11, dtype=np.float32),
+}
+ACTION_SPACE = {"type": "discrete", "n": 4, "start": 0}
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. Settings and sessions (sections 4.2 to 4.5)
+# ---------------------------------------------------------------------------------------------
+
+DEFAULT_SETTINGS = {
+    "width": 9,
+    "height": 9,
+    "obstacles": 0,
+    "scenarios": None,
+    "num_envs": 1,
+    "seed": None,
+    "max_steps": 500,
+    "observation": "paper",
+    "reward": "paper",
+    "autoreset": True,
+    "completable": False,
+    "initial_coverage": "start",
+}
+
+
+def validate_settings(given: Any, max_envs: int) -> dict:
+    """Fill in the defaults and check every setting; raise ``invalid_settings`` when one is wrong."""
+    if not isinstance(given, dict):
+        raise ProtocolError("bad_request", "settings must be a map")
+    settings = dict(DEFAULT_SETTINGS)
+    settings.update({key: value for key, value in given.items() if key in DEFAULT_SETTINGS})  # unknown keys ignored
+
+    def integer(key: str, low: int, high: int) -> None:
+        value = settings[key]
+        if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+            raise ProtocolError("invalid_settings", f"{key} must be an integer in {low}..{high}, got {value!r}")
+
+    def choice(key: str, options: list[str]) -> None:
+        if not isinstance(settings[key], str) or settings[key] not in options:
+            raise ProtocolError("invalid_settings", f"{key} must be one of {options}, got {settings[key]!r}")
+
+    integer("width", 2, 64)
+    integer("height", 2, 64)
+    integer("obstacles", 0, settings["width"] * settings["height"] - 2)
+    integer("num_envs", 1, max_envs)
+    integer("max_steps", 1, 2**31 - 1)
+    if settings["seed"] is not None:
+        integer("seed", 0, 2**63 - 1)
+    for key in ("autoreset", "completable"):
+        if not isinstance(settings[key], bool):
+            raise ProtocolError("invalid_settings", f"{key} must be true or false, got {settings[key]!r}")
+    choice("observation", OBSERVATION_PRESETS)
+    choice("reward", REWARD_PRESETS)
+    choice("initial_coverage", ["start", "window"])
+    if settings["scenarios"] is not None:
+        if not isinstance(settings["scenarios"], list) or not settings["scenarios"]:
+            raise ProtocolError("invalid_settings", "scenarios must be null or a non-empty list of Scenario maps")
+        for scenario in settings["scenarios"]:
+            parse_scenario(scenario, settings["width"], settings["height"])
+    return settings
+
+
+class Session:
+    """``num_envs`` environments stepped together, owned by one client."""
+
+    def __init__(self, session_id: str, client: str, settings: dict) -> None:
+        self.id = session_id
+        self.client = client
+        self.settings = settings
+        self.num_envs = settings["num_envs"]
+        self.envs = [Environment(settings["max_steps"], settings["initial_coverage"]) for _ in range(self.num_envs)]
+        self.rng = np.random.default_rng(settings["seed"])  # seed None: fresh entropy
+        scenarios = settings["scenarios"]
+        self.scenarios = None if scenarios is None else [parse_scenario(s, settings["width"], settings["height"]) for s in scenarios]
+        self.next_scenario = self.num_envs  # after env i took scenario i, later resets take the next ones
+        self.steps = 0
+        self.created = time.time()
+
+    def new_layout(self, index: int) -> Layout:
+        """The layout for the next episode of environment ``index`` (section 7)."""
+        if self.scenarios is None:
+            s = self.settings
+            return random_layout(self.rng, s["width"], s["height"], s["obstacles"], s["completable"])
+        if self.envs[index].layout is None:  # the first reset of environment i takes scenario i
+            return self.scenarios[index % len(self.scenarios)]
+        layout = self.scenarios[self.next_scenario % len(self.scenarios)]
+        self.next_scenario += 1
+        return layout
+
+    def reset(self, seed: int | None, index: list[int] | None) -> dict:
+        """Reset the environments of ``index`` (all when None); the reply of section 4.3."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        indices = list(range(self.num_envs)) if index is None else index
+        for i in indices:
+            self.envs[i].reset(self.new_layout(i))
+        envs = [self.envs[i] for i in indices]
+        return {
+            "obs": self.observations(envs),
+            "info": {**self.state_info(envs), "coverable": np.array([e.coverable for e in envs], dtype="<i4"),
+                     "scenario": [e.layout.to_scenario() for e in envs]},
+            "index": np.array(indices, dtype="<i4"),
+        }
+
+    def step(self, actions: np.ndarray) -> dict:
+        """Step every environment once; the reply of section 4.4. A rejected step changes nothing."""
+        if any(env.layout is None for env in self.envs):
+            raise ProtocolError("needs_reset", "this session has not been reset yet: send reset before step")
+        if actions.ndim != 1 or len(actions) != self.num_envs:
+            raise ProtocolError("wrong_action_count", f"got actions of shape {list(actions.shape)}, this session has {self.num_envs} environments")
+        bad = [int(a) for a in actions if not 0 <= int(a) < len(MOVES)]
+        if bad:
+            raise ProtocolError("invalid_action", f"actions must be in 0..{len(MOVES) - 1} (Discrete(4)), got {bad}")
+        ended_before = [i for i, env in enumerate(self.envs) if env.ended]
+        if ended_before:  # only possible with autoreset false
+            raise ProtocolError("needs_reset", f"environments {ended_before} ended: reset them (index={ended_before}) before stepping")
+
+        results = [env.step(int(a)) for env, a in zip(self.envs, actions)]
+        self.steps += 1
+        reply = {
+            "obs": self.observations(self.envs),
+            "reward": np.array([r for r, _, _ in results], dtype="<f4"),
+            "terminated": np.array([t for _, t, _ in results], dtype="|b1"),
+            "truncated": np.array([t for _, _, t in results], dtype="|b1"),
+            "info": self.state_info(self.envs),
+            "final": None,
+            "reset": None,
+        }
+        ended = [i for i, env in enumerate(self.envs) if env.ended]
+        if ended:
+            envs = [self.envs[i] for i in ended]
+            reply["final"] = {
+                "index": np.array(ended, dtype="<i4"),
+                "obs": reply["obs"][ended],
+                "info": {**self.state_info(envs),
+                         "coverable": np.array([e.coverable for e in envs], dtype="<i4"),
+                         "success": np.array([len(e.covered) == e.coverable and not e.collided for e in envs], dtype="|b1"),
+                         "length": np.array([e.length for e in envs], dtype="<i4"),
+                         "return": np.array([e.episode_return for e in envs], dtype="<f4")},
+            }
+        if ended and self.settings["autoreset"]:
+            reset = self.reset(None, ended)  # obs[i] and info[i] become the next episode's first state
+            reply["obs"][ended] = reset["obs"]
+            for key in ("position", "covered", "collided"):
+                reply["info"][key][ended] = reset["info"][key]
+            reply["reset"] = {"index": reset["index"], "scenario": reset["info"]["scenario"]}
+        return reply
+
+    @staticmethod
+    def observations(envs: list[Environment]) -> np.ndarray:
+        """Stack the observations of ``envs`` into an array of shape ``(k, 11)``."""
+        return np.array([env.observation() for env in envs], dtype="<f4").reshape(len(envs), 11)
+
+    @staticmethod
+    def state_info(envs: list[Environment]) -> dict:
+        """The ``position``, ``covered`` and ``collided`` info arrays of ``envs``."""
+        return {
+            "position": np.array([env.position for env in envs], dtype="<i4").reshape(len(envs), 2),
+            "covered": np.array([len(env.covered) for env in envs], dtype="<i4"),
+            "collided": np.array([env.collided for env in envs], dtype="|b1"),
+        }
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. The server (sections 2, 4, 5 and 8)
+# ---------------------------------------------------------------------------------------------
+
+
+class MinimalSimulator:
+    """Answers the operations of section 4 on ``covrl/sim/{sim}/rpc/*``.
+
+    :param zsession: an open Zenoh session
+    :param sim_id: this simulator's id
+    :param max_sessions: sessions held at once before ``limit_reached``
+    :param max_envs: environments per session at most
+    :param max_request_bytes: longest request payload before ``too_large``
+    """
+
+    def __init__(self, zsession: zenoh.Session, sim_id: str, max_sessions: int = 64, max_envs: int = 1024,
+                 max_request_bytes: int = 4 * 1024 * 1024) -> None:
+        self.sim_id = sim_id
+        self.limits = {"max_request_bytes": max_request_bytes, "max_sessions": max_sessions, "max_envs_per_session": max_envs}
+        self.lock = threading.Lock()  # Zenoh calls back from its own threads: one request at a time
+        self.sessions: dict[str, Session] = {}
+        self.closed: dict[str, float] = {}  # closed session id -> time it was closed
+        self.greeted: set[str] = set()  # clients that completed hello
+        self.recent_steps: collections.deque[tuple[float, int]] = collections.deque()
+        self.operations: dict[str, Callable[[dict], dict]] = {
+            "hello": self.hello, "create": self.create, "reset": self.reset,
+            "step": self.step, "close": self.close, "status": self.status,
+        }
+        # Declare the queryable first, then the liveliness token that tells clients we are here.
+        self.queryable = zsession.declare_queryable(f"covrl/sim/{sim_id}/rpc/*", self.on_query)
+        self.client_watch = zsession.liveliness().declare_subscriber("covrl/alive/client/*", self.on_client_token)
+        self.token = zsession.liveliness().declare_token(f"covrl/alive/sim/{sim_id}")
+
+    # -- plumbing --------------------------------------------------------------------------
+
+    def on_query(self, query: zenoh.Query) -> None:
+        """Answer one query with exactly one ok or err reply, whatever it carries."""
+        try:
+            op = str(query.key_expr).rsplit("/", 1)[-1]
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            with self.lock:
+                reply = self.dispatch(op, payload)
+            query.reply(query.key_expr, encode(reply))
+        except ProtocolError as error:
+            query.reply_err(encode({"code": error.code, "message": error.message}))
+        except Exception as exc:  # a bug here must not stop the simulator
+            query.reply_err(encode({"code": "internal", "message": f"{type(exc).__name__}: {exc}"}))
+
+    def dispatch(self, op: str, payload: bytes) -> dict:
+        """Decode the request and run operation ``op``."""
+        if op not in self.operations:
+            raise ProtocolError("unknown_op", f"no operation {op!r}; the operations are {sorted(self.operations)}")
+        return self.operations[op](decode_request(payload, self.limits["max_request_bytes"]))
+
+    def on_client_token(self, sample: zenoh.Sample) -> None:
+        """A client's liveliness token disappeared: close all of its sessions (section 8)."""
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        client = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.lock:
+            self.greeted.discard(client)
+            for session_id in [sid for sid, s in self.sessions.items() if s.client == client]:
+                self.forget(session_id)
+
+    def forget(self, session_id: str) -> None:
+        """Drop a session and remember its id as closed."""
+        del self.sessions[session_id]
+        now = time.time()
+        self.closed[session_id] = now
+        for old in [sid for sid, t in self.closed.items() if now - t > CLOSED_MEMORY_SECONDS]:
+            del self.closed[old]
+
+    def session_of(self, request: dict) -> Session:
+        """The session the request names, if it exists and belongs to the requesting client."""
+        client = require_id(request, "client")
+        session_id = require(request, "session", str)
+        if session_id in self.closed:
+            raise ProtocolError("closed_session", f"session {session_id[:8]}... was closed; create a new one")
+        session = self.sessions.get(session_id)
+        if session is None or session.client != client:
+            raise ProtocolError("unknown_session", f"no session {session_id[:8]}... for client {client!r}; create one first")
+        return session
+
+    # -- operations --------------------------------------------------------------------------
+
+    def describe(self) -> dict:
+        """The ``simulator`` map of ``hello`` and ``status``."""
+        return {"id": self.sim_id, "name": SIMULATOR_NAME, "version": SIMULATOR_VERSION}
+
+    def hello(self, request: dict) -> dict:
+        """Section 4.1: check the MAJOR version and remember the client."""
+        version = require(request, "protocol", str)
+        client = require_id(request, "client")
+        if not re.match(r"^\d+\.\d+\.\d+$", version):
+            raise ProtocolError("bad_request", f"protocol must be MAJOR.MINOR.PATCH, got {version!r}")
+        if version.split(".")[0] != PROTOCOL_VERSION.split(".")[0]:
+            raise ProtocolError("version_mismatch", f"client speaks protocol {version}, simulator speaks {PROTOCOL_VERSION}; "
+                                                    "use a client and a simulator of the same MAJOR version")
+        self.greeted.add(client)
+        return {
+            "protocol": PROTOCOL_VERSION,
+            "simulator": self.describe(),
+            "capabilities": CAPABILITIES,
+            "limits": self.limits,
+            "presets": {"observation": OBSERVATION_PRESETS, "reward": REWARD_PRESETS},
+        }
+
+    def create(self, request: dict) -> dict:
+        """Section 4.2: open a session bound to the client."""
+        client = require_id(request, "client")
+        if client not in self.greeted:
+            raise ProtocolError("no_handshake", f"client {client!r} has not sent hello; send hello before create")
+        settings = validate_settings(require(request, "settings", dict), self.limits["max_envs_per_session"])
+        if len(self.sessions) >= self.limits["max_sessions"]:
+            raise ProtocolError("limit_reached", f"this simulator already holds {len(self.sessions)} sessions; close one or use another simulator")
+        session = Session(secrets.token_hex(16), client, settings)  # 128 random bits
+        self.sessions[session.id] = session
+        return {"session": session.id, "num_envs": session.num_envs, "observation_space": OBSERVATION_SPACE,
+                "action_space": ACTION_SPACE, "settings": settings}
+
+    def reset(self, request: dict) -> dict:
+        """Section 4.3: reset some or all environments, optionally re-seeding."""
+        session = self.session_of(request)
+        seed = request.get("seed")
+        if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**63):
+            raise ProtocolError("bad_request", f"seed must be null or an integer in 0..2**63-1, got {seed!r}")
+        index = request.get("index")
+        if index is not None:
+            values = index.tolist() if isinstance(index, np.ndarray) and index.dtype.kind in "iu" and index.ndim == 1 else index
+            if not isinstance(values, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in values):
+                raise ProtocolError("bad_request", "index must be null or a list of environment indices")
+            if any(not 0 <= i < session.num_envs for i in values) or len(set(values)) != len(values):
+                raise ProtocolError("bad_request", f"index must list distinct environments in 0..{session.num_envs - 1}, got {values}")
+            index = values
+        return session.reset(seed, index)
+
+    def step(self, request: dict) -> dict:
+        """Section 4.4: step every environment of the session once."""
+        session = self.session_of(request)
+        actions = require(request, "actions", (np.ndarray, list))
+        actions = np.asarray(actions)
+        if actions.dtype.kind not in "iu" and actions.size > 0:
+            raise ProtocolError("invalid_action", f"actions must be integers, got dtype {actions.dtype.str}")
+        reply = session.step(actions.astype(np.int64))
+        now = time.time()
+        self.recent_steps.append((now, session.num_envs))
+        while self.recent_steps and now - self.recent_steps[0][0] > 10.0:
+            self.recent_steps.popleft()
+        return reply
+
+    def close(self, request: dict) -> dict:
+        """Section 4.5: close a session; later requests naming it get ``closed_session``."""
+        session = self.session_of(request)
+        self.forget(session.id)
+        return {"closed": session.id}
+
+    def status(self, request: dict) -> dict:
+        """Section 4.6: what this simulator holds; session ids shortened to 8 characters."""
+        now = time.time()
+        window_steps = sum(n for t, n in self.recent_steps if now - t <= 10.0)
+        return {
+            "simulator": self.describe(),
+            "protocol": PROTOCOL_VERSION,
+            "sessions": [{"session": s.id[:8], "client": s.client, "num_envs": s.num_envs, "steps": s.steps,
+                          "created": s.created} for s in self.sessions.values()],
+            "load": {"sessions": len(self.sessions), "envs": sum(s.num_envs for s in self.sessions.values()),
+                     "steps_per_second": window_steps / 10.0},
+        }
+
+
+def zenoh_config(listen: list[str], connect: list[str]) -> zenoh.Config:
+    """A peer-mode Zenoh configuration; with explicit endpoints, multicast scouting is off."""
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps("peer"))
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen or connect:
+        config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the command line, serve until SIGINT or SIGTERM, and return the exit code."""
+    parser = argparse.ArgumentParser(description="A minimal covrl simulator written from PROTOCOL.md alone.")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7448")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to (a router or a peer)")
+    parser.add_argument("--id", default=f"sim-{secrets.token_hex(4)}", help="simulator id (default: sim- and 8 random hex digits)")
+    parser.add_argument("--max-sessions", type=int, default=64)
+    parser.add_argument("--max-envs", type=int, default=1024)
+    parser.add_argument("--max-request-bytes", type=int, default=4 * 1024 * 1024)
+    args = parser.parse_args(argv)
+    if not ID_PATTERN.match(args.id):
+        parser.error(f"--id {args.id!r} must be 1 to 64 characters of [A-Za-z0-9_.-]")
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    zsession = zenoh.open(zenoh_config(args.listen, args.connect))
+    MinimalSimulator(zsession, args.id, args.max_sessions, args.max_envs, args.max_request_bytes)
+    endpoints = " ".join(args.listen + args.connect) or "zenoh (multicast scouting)"
+    print(f"covrl-sim {args.id} ready on {endpoints}", flush=True)
+    while not stop.wait(0.5):
+        pass
+    zsession.close()  # undeclares the liveliness token: clients see the simulator leave
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
