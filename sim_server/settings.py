@@ -1,0 +1,121 @@
+"""Settings of a session's coverage world (PROTOCOL.md section 4.2), validated."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from protocol.errors import ProtocolError
+from sim_server.layouts import MAX_SIZE, MIN_SIZE, Scenario
+
+INITIAL_COVERAGE = ("start", "window")
+MAX_EPISODE_STEPS = 1_000_000
+MAX_SEED = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class WorldSettings:
+    """Everything that defines a session's environments.
+
+    :param width: grid cells along x (2..64).
+    :param height: grid cells along y (2..64).
+    :param obstacles: obstacles per random layout.
+    :param scenarios: explicit layouts instead of random ones, dealt in order.
+    :param num_envs: environments stepped together.
+    :param seed: seed of the layout generator; None draws fresh entropy.
+    :param max_steps: episode cap; reaching it truncates the episode.
+    :param observation: observation preset name.
+    :param reward: reward preset name.
+    :param autoreset: environments reset themselves when an episode ends.
+    :param completable: random layouts are redrawn until every free cell is coverable.
+    :param initial_coverage: ``"start"`` covers the start cell at reset (the paper), ``"window"`` its 3x3 window.
+    """
+
+    width: int = 9
+    height: int = 9
+    obstacles: int = 0
+    scenarios: tuple[Scenario, ...] | None = None
+    num_envs: int = 1
+    seed: int | None = None
+    max_steps: int = 500
+    observation: str = "paper"
+    reward: str = "paper"
+    autoreset: bool = True
+    completable: bool = False
+    initial_coverage: str = "start"
+
+    @classmethod
+    def from_dict(cls, data: object, max_envs: int = 1024) -> "WorldSettings":
+        """Validate a settings map from the wire; missing keys take their defaults.
+
+        When ``scenarios`` is given and ``width``/``height`` are not, the grid size is taken from
+        the scenarios (which must all share it).
+
+        :param data: the ``settings`` map of a ``create`` request.
+        :param max_envs: the simulator's limit on ``num_envs``.
+        :raises ProtocolError: code ``invalid_settings``, with a message naming the setting.
+        """
+        from sim_server.observations import OBSERVATIONS
+        from sim_server.rewards import REWARDS
+
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise _invalid(f"settings must be a map, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        values = {key: value for key, value in data.items() if key in known}
+
+        scenarios = values.get("scenarios")
+        if scenarios is not None:
+            if not isinstance(scenarios, (list, tuple)) or not scenarios:
+                raise _invalid("scenarios must be a non-empty list of scenario maps")
+            parsed = []
+            for number, item in enumerate(scenarios):
+                try:
+                    parsed.append(Scenario.from_dict(item))
+                except ValueError as exc:
+                    raise _invalid(f"scenarios[{number}]: {exc}") from None
+            values.setdefault("width", parsed[0].width)
+            values.setdefault("height", parsed[0].height)
+            values["scenarios"] = tuple(parsed)
+
+        settings = cls(**values)
+        settings._check(max_envs, OBSERVATIONS, REWARDS)
+        return settings
+
+    def _check(self, max_envs: int, observations: dict, rewards: dict) -> None:
+        _int_in("width", self.width, MIN_SIZE, MAX_SIZE)
+        _int_in("height", self.height, MIN_SIZE, MAX_SIZE)
+        _int_in("obstacles", self.obstacles, 0, self.width * self.height - 2)
+        _int_in("num_envs", self.num_envs, 1, max_envs)
+        _int_in("max_steps", self.max_steps, 1, MAX_EPISODE_STEPS)
+        if self.seed is not None:
+            _int_in("seed", self.seed, 0, MAX_SEED)
+        for name in ("autoreset", "completable"):
+            if not isinstance(getattr(self, name), bool):
+                raise _invalid(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.observation not in observations:
+            raise _invalid(f"unknown observation preset {self.observation!r}; known: {', '.join(observations)}")
+        if self.reward not in rewards:
+            raise _invalid(f"unknown reward preset {self.reward!r}; known: {', '.join(rewards)}")
+        if self.initial_coverage not in INITIAL_COVERAGE:
+            raise _invalid(f"initial_coverage must be one of {', '.join(INITIAL_COVERAGE)}, got {self.initial_coverage!r}")
+        for number, scenario in enumerate(self.scenarios or ()):
+            if (scenario.width, scenario.height) != (self.width, self.height):
+                raise _invalid(
+                    f"scenarios[{number}] is {scenario.width}x{scenario.height}, the session is {self.width}x{self.height}"
+                )
+
+    def to_dict(self) -> dict:
+        """The settings as a plain map (the ``settings`` echoed by ``create``)."""
+        data = asdict(self)
+        data["scenarios"] = None if self.scenarios is None else [s.to_dict() for s in self.scenarios]
+        return data
+
+
+def _invalid(message: str) -> ProtocolError:
+    return ProtocolError("invalid_settings", message)
+
+
+def _int_in(name: str, value: object, low: int, high: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise _invalid(f"{name} must be an integer in {low}..{high}, got {value!r}")

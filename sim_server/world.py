@@ -1,0 +1,336 @@
+"""The coverage world: N environments of the paper's grid, stepped together.
+
+This is the simulator core, with no transport. The server encodes what :meth:`CoverageWorld.reset`
+and :meth:`CoverageWorld.step` return and adds nothing; their maps are the ``reset`` and ``step``
+replies of PROTOCOL.md sections 4.3 and 4.4.
+
+**Action space**: ``Discrete(4)``: 0 east (x+1), 1 west (x-1), 2 north (y+1), 3 south (y-1).
+
+**Observation space**: set by the observation preset (:mod:`sim_server.observations`); the
+default, ``paper``, is ``Box(0, 1, (11,), float32)``: position, eight ray readings, covered count.
+
+**Rewards**: set by the reward preset (:mod:`sim_server.rewards`); the default, ``paper``, is
+``-0.1`` per step, ``+0.1`` per newly covered cell, ``-10`` for a collision or ``+0.01`` for a
+safe move, and ``+10`` on completing the coverage.
+
+**Starting state**: a layout from the scenario list or the paper's random rule (uniform start
+with a free neighbour, then uniform distinct obstacles); the start cell is covered (with
+``initial_coverage="window"``, its 3x3 window).
+
+**Episode end**: terminated on a collision (the robot stays) or when every coverable free cell
+is covered (success); truncated after ``max_steps`` steps. A move off the grid leaves the robot in
+place and is not a collision. After every non-colliding step the robot's cell and its eight
+neighbours are covered.
+
+**Arguments**: a :class:`~sim_server.settings.WorldSettings`.
+
+Physics: each environment has a pymunk space (:class:`~sim_server.physics.CellPhysics`). Moves
+are checked with a pymunk sweep of the robot's body and the sensors are pymunk ray queries.
+The world is static within an episode, so the eight readings of a cell are queried once per
+episode, the first time the robot stands on it, and remembered until the next reset.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.errors import ProtocolError
+from protocol.spaces import discrete
+from sim_server.layouts import MOVES, Scenario, coverable_mask, random_layout
+from sim_server.observations import OBSERVATIONS
+from sim_server.physics import RAY_DIRECTIONS, CellPhysics
+from sim_server.rewards import REWARDS
+from sim_server.settings import WorldSettings
+
+_MOVES = np.array(MOVES, dtype=np.int32)  # (4, 2) dx, dy per action
+# The ray that looks the way each action moves (E, W, N, S) — the robot knows that move is blocked.
+_RAY_OF_ACTION = np.array([RAY_DIRECTIONS.index(move) for move in MOVES])
+# Offsets of a 3x3 window (dy, dx), applied to grids padded by one cell.
+_WINDOW_DY, _WINDOW_DX = (a.ravel() for a in np.mgrid[-1:2, -1:2])
+
+
+class CoverageWorld:
+    """N independent environments of the coverage world, reset and stepped in batches.
+
+    :param settings: the session's settings (grid, layouts, presets, episode cap, seed).
+    """
+
+    def __init__(self, settings: WorldSettings) -> None:
+        self.settings = settings
+        self.num_envs = n = settings.num_envs
+        h, w = settings.height, settings.width
+        self._observation = OBSERVATIONS[settings.observation]
+        self._reward = REWARDS[settings.reward]
+        self.observation_space = self._observation.space(settings)
+        self.action_space = discrete(len(MOVES))
+        self._rng = np.random.default_rng(settings.seed)
+        self._next_scenario = 0
+        self._physics = [CellPhysics(w, h) for _ in range(n)]
+        self._env_index = np.arange(n)
+
+        # Per-environment state. Grids are indexed [env, y, x]; the padded ones have a one-cell
+        # border (never free, never covered) so that 3x3 windows need no bounds checks.
+        self.scenarios: list[Scenario | None] = [None] * n
+        self.position = np.zeros((n, 2), dtype=np.int32)
+        self.sensors = np.zeros((n, 8), dtype=np.int8)
+        self.covered = np.zeros(n, dtype=np.int32)  # covered free cells
+        self.coverable = np.zeros(n, dtype=np.int32)
+        self.steps = np.zeros(n, dtype=np.int32)
+        self.episode_return = np.zeros(n, dtype=np.float64)
+        self.collided = np.zeros(n, dtype=bool)
+        self.last_reward = np.zeros(n, dtype=np.float32)  # reward of the last step (for the stream)
+        self.last_done = np.zeros(n, dtype=bool)  # the last step ended the episode (for the stream)
+        self.ended = np.ones(n, dtype=bool)  # no episode running (before the first reset)
+        self._free_padded = np.zeros((n, h + 2, w + 2), dtype=bool)
+        self._covered_padded = np.zeros((n, h + 2, w + 2), dtype=bool)
+        self.obstacles = np.zeros((n, h, w), dtype=bool)  # the truth; only frames use it
+        self.seen_obstacles = np.zeros((n, h, w), dtype=bool)  # obstacles a ray has met
+        self._ray_memory = np.full((n, h, w, 8), -1, dtype=np.int8)  # -1: cell not sensed this episode
+        self.total_steps = 0
+        self.episodes = 0
+
+    # ------------------------------------------------------------------ views
+
+    @property
+    def covered_grid(self) -> np.ndarray:
+        """Covered free cells, ``(N, height, width)`` bool (a view)."""
+        return self._covered_padded[:, 1:-1, 1:-1]
+
+    def action_mask(self, index: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """Moves not known to hit an obstacle, ``(k, 4)`` bool, from the current ray readings."""
+        return self.sensors[index][:, _RAY_OF_ACTION] == 0
+
+    # ------------------------------------------------------------------ reset
+
+    def reset(self, seed: int | None = None, index: list[int] | np.ndarray | None = None) -> dict:
+        """Start new episodes in environments ``index`` (all when None).
+
+        :param seed: re-seed the layout generator first (same seed, same layouts).
+        :return: the ``reset`` reply of PROTOCOL.md 4.3: ``obs``, ``info`` (position, covered,
+            collided, coverable, scenario list, action_mask) and ``index``.
+        :raises ProtocolError: ``bad_request`` when ``index`` names no environment of the session.
+        """
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+            self._next_scenario = 0
+        index = self._check_index(index)
+        for i in index:
+            self._start_episode(int(i), self._draw_scenario())
+        return {
+            "obs": self._observation.build(self, index),
+            "info": {**self._info(index), "coverable": self.coverable[index], "scenario": self._scenario_dicts(index)},
+            "index": index.astype(np.int32),
+        }
+
+    def _check_index(self, index: list[int] | np.ndarray | None) -> np.ndarray:
+        if index is None:
+            return self._env_index.copy()
+        index = np.asarray(index)
+        if index.ndim != 1 or index.size == 0 or not np.issubdtype(index.dtype, np.integer):
+            raise ProtocolError("bad_request", "reset index must be a non-empty list of environment numbers")
+        if index.min() < 0 or index.max() >= self.num_envs or len(np.unique(index)) != len(index):
+            raise ProtocolError(
+                "bad_request", f"reset index must list distinct environments in 0..{self.num_envs - 1}"
+            )
+        return index.astype(np.int64)
+
+    def _draw_scenario(self) -> Scenario:
+        s = self.settings
+        if s.scenarios is not None:
+            scenario = s.scenarios[self._next_scenario % len(s.scenarios)]
+            self._next_scenario += 1
+            return scenario
+        return random_layout(self._rng, s.width, s.height, s.obstacles, completable=s.completable)
+
+    def _start_episode(self, i: int, scenario: Scenario) -> None:
+        obstacles = scenario.obstacle_grid()
+        x, y = scenario.start
+        self.scenarios[i] = scenario
+        self.obstacles[i] = obstacles
+        self._free_padded[i, 1:-1, 1:-1] = ~obstacles
+        self.coverable[i] = int(coverable_mask(obstacles, scenario.start).sum())
+        self._physics[i].load(scenario.obstacles, scenario.start)
+        self._ray_memory[i] = -1
+        self.seen_obstacles[i] = False
+        self._covered_padded[i] = False
+        if self.settings.initial_coverage == "window":
+            self._covered_padded[i, y : y + 3, x : x + 3] = self._free_padded[i, y : y + 3, x : x + 3]
+        else:
+            self._covered_padded[i, y + 1, x + 1] = True
+        self.position[i] = (x, y)
+        self._sense(np.array([i]))
+        self.covered[i] = int(self._covered_padded[i].sum())
+        self.steps[i] = 0
+        self.episode_return[i] = 0.0
+        self.collided[i] = False
+        self.ended[i] = False
+        self.last_reward[i] = 0.0
+        self.episodes += 1
+
+    # ------------------------------------------------------------------ step
+
+    def step(self, actions: np.ndarray) -> dict:
+        """Step every environment once with ``actions[i]`` for environment i.
+
+        :param actions: integer array of shape ``(num_envs,)``, values in 0..3.
+        :return: the ``step`` reply of PROTOCOL.md 4.4: ``obs``, ``reward``, ``terminated``,
+            ``truncated``, ``info`` (position, covered, collided, action_mask), ``final`` and ``reset``.
+        :raises ProtocolError: ``wrong_action_count``, ``invalid_action`` or ``needs_reset``;
+            the world is unchanged then.
+        """
+        actions = self._check_actions(actions)
+        n = self.num_envs
+
+        # Moves: off-grid moves stay put; the rest are swept through pymunk.
+        target = self.position + _MOVES[actions]
+        inside = (
+            (target[:, 0] >= 0) & (target[:, 0] < self.settings.width) & (target[:, 1] >= 0) & (target[:, 1] < self.settings.height)
+        )
+        collided = np.zeros(n, dtype=bool)
+        for i in np.flatnonzero(inside):
+            x, y = self.position[i]
+            dx, dy = _MOVES[actions[i]]
+            collided[i] = self._physics[i].move_blocked(x, y, dx, dy)
+        moves = inside & ~collided
+        self.position[moves] = target[moves]
+        for i in np.flatnonzero(moves):
+            self._physics[i].place_robot(*self.position[i])
+
+        # Sensing and coverage for every environment that did not collide.
+        safe = np.flatnonzero(~collided)
+        self._sense(safe)
+        gained = np.zeros(n, dtype=np.int32)
+        if safe.size:
+            ys = self.position[safe, 1, None] + 1 + _WINDOW_DY  # padded coordinates
+            xs = self.position[safe, 0, None] + 1 + _WINDOW_DX
+            env = safe[:, None]
+            fresh = self._free_padded[env, ys, xs] & ~self._covered_padded[env, ys, xs]
+            gained[safe] = fresh.sum(axis=1)
+            self._covered_padded[env, ys, xs] |= self._free_padded[env, ys, xs]
+        self.covered += gained
+
+        completed = ~collided & (self.covered == self.coverable)
+        reward = self._reward(gained, collided, completed)
+        self.steps += 1
+        self.episode_return += reward
+        self.collided = collided
+        self.total_steps += n
+        terminated = collided | completed
+        truncated = ~terminated & (self.steps >= self.settings.max_steps)
+        self.last_reward = reward
+        self.last_done = terminated | truncated
+
+        reply = {
+            "obs": self._observation.build(self, self._env_index),
+            "reward": reward,
+            "terminated": terminated,
+            "truncated": truncated,
+            "info": self._info(self._env_index),
+            "final": None,
+            "reset": None,
+        }
+        done = np.flatnonzero(terminated | truncated)
+        if done.size:
+            reply["final"] = self._final(done, reply["obs"][done], completed[done])
+            if self.settings.autoreset:
+                reply["reset"] = self._autoreset(done, reply)
+            else:
+                self.ended[done] = True
+        return reply
+
+    def _check_actions(self, actions: object) -> np.ndarray:
+        actions = np.asarray(actions)
+        if actions.ndim != 1 or actions.shape[0] != self.num_envs:
+            raise ProtocolError(
+                "wrong_action_count",
+                f"the session has {self.num_envs} environments, the step sent {actions.size} actions; send one per environment",
+            )
+        if not np.issubdtype(actions.dtype, np.integer):
+            raise ProtocolError("invalid_action", f"actions must be integers, got dtype {actions.dtype}")
+        bad = np.flatnonzero((actions < 0) | (actions >= len(MOVES)))
+        if bad.size:
+            raise ProtocolError(
+                "invalid_action",
+                f"action {int(actions[bad[0]])} of environment {int(bad[0])} is outside Discrete({len(MOVES)}) (0 east, 1 west, 2 north, 3 south)",
+            )
+        if self.ended.any():
+            ended = np.flatnonzero(self.ended)
+            raise ProtocolError(
+                "needs_reset",
+                f"environment(s) {ended[:8].tolist()} have no running episode; send reset first",
+            )
+        return actions.astype(np.int64)
+
+    def _sense(self, index: np.ndarray) -> None:
+        """Update the ray readings of environments ``index`` at their current cells."""
+        if not index.size:
+            return
+        x, y = self.position[index, 0], self.position[index, 1]
+        readings = self._ray_memory[index, y, x]
+        for k in np.flatnonzero(readings[:, 0] < 0):  # first visit of the cell this episode
+            i = index[k]
+            readings[k] = self._ray_memory[i, y[k], x[k]] = self._physics[i].sense()
+        self.sensors[index] = readings
+        # Remember obstacles the rays met (for memory-based observations and the stream).
+        hit_env, hit_ray = np.nonzero(readings == 1)
+        if hit_env.size:
+            directions = np.array(RAY_DIRECTIONS)[hit_ray]
+            self.seen_obstacles[index[hit_env], y[hit_env] + directions[:, 1], x[hit_env] + directions[:, 0]] = True
+
+    def _info(self, index: np.ndarray) -> dict:
+        return {
+            "position": self.position[index].copy(),
+            "covered": self.covered[index].copy(),
+            "collided": self.collided[index].copy(),
+            "action_mask": self.action_mask(index),
+        }
+
+    def _final(self, done: np.ndarray, obs: np.ndarray, completed: np.ndarray) -> dict:
+        return {
+            "index": done.astype(np.int32),
+            "obs": obs,
+            "info": {
+                "position": self.position[done].copy(),
+                "covered": self.covered[done].copy(),
+                "collided": self.collided[done].copy(),
+                "coverable": self.coverable[done].copy(),
+                "success": completed,
+                "length": self.steps[done].copy(),
+                "return": self.episode_return[done].astype(np.float32),
+            },
+        }
+
+    def _autoreset(self, done: np.ndarray, reply: dict) -> dict:
+        for i in done:
+            self._start_episode(int(i), self._draw_scenario())
+        reply["obs"][done] = self._observation.build(self, done)
+        for key, value in self._info(done).items():
+            reply["info"][key][done] = value
+        return {"index": done.astype(np.int32), "scenario": self._scenario_dicts(done)}
+
+    def _scenario_dicts(self, index: np.ndarray) -> list[dict]:
+        return [self.scenarios[i].to_dict() for i in index]
+
+    # ------------------------------------------------------------------ stream
+
+    def frame(self, kind: str, index: np.ndarray | None = None) -> dict:
+        """A stream Frame (PROTOCOL.md section 6) of environments ``index`` (all when None), without ``session``/``seq``.
+
+        ``grid`` codes: 0 uncovered free, 1 covered free, 2 obstacle not yet sensed, 3 sensed obstacle.
+        """
+        index = self._env_index if index is None else np.asarray(index)
+        grid = self.covered_grid[index].astype(np.uint8)
+        grid[self.obstacles[index]] = 2
+        grid[self.seen_obstacles[index]] = 3
+        return {
+            "kind": kind,
+            "index": index.astype(np.int32),
+            "position": self.position[index].copy(),
+            "covered": self.covered[index].copy(),
+            "coverable": self.coverable[index].copy(),
+            "steps": self.steps[index].copy(),
+            "reward": self.last_reward[index].copy(),
+            "done": self.last_done[index].copy(),
+            "grid": grid,
+            "obs": self._observation.build(self, index),
+        }
