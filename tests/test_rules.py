@@ -224,6 +224,8 @@ def test_pymunk_rays_and_sweeps_agree_with_the_layout_everywhere():
 
         for y in range(9):
             for x in range(9):
+                if grid[y, x]:
+                    continue  # the robot never stands on an obstacle
                 physics.place_robot(x, y)
                 assert physics.sense().tolist() == [truth(x + dx, y + dy) for dx, dy in RAY_DIRECTIONS]
                 for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
