@@ -1,0 +1,31 @@
+# covrl: `make demo` trains and evaluates a planner on a local simulator; `make test` runs the suite.
+# Both create a local virtual environment (.venv) with everything they need.
+
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+DEMO_STEPS ?= 100000
+
+.PHONY: install demo test bench clean
+
+install: $(VENV)/.installed
+
+# torch is pinned in pyproject.toml (CPU build); an unpinned torch can pull a multi-GB CUDA build.
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[train,test]'
+	touch $@
+
+demo: install
+	$(BIN)/covrl train --algo ppo --obstacles 0 --steps $(DEMO_STEPS) --out runs/demo
+	$(BIN)/covrl eval --model runs/demo/model.zip --scenarios scenarios/open-100.jsonl
+
+test: install
+	$(BIN)/python -m pytest
+
+bench: install
+	$(BIN)/covrl bench all
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache
