@@ -15,8 +15,8 @@ _COMMAND_MODULES = (
     "sim_server.cli",
     "protocol.cli",
     "trainer.cli",
-    "trainer.eval_cli",
-    "trainer.bench_cli",
+    "evaluation.cli",
+    "benchmarks.cli",
 )
 
 
