@@ -1,0 +1,358 @@
+"""Command line of the simulator side: ``covrl sim serve|list``, ``covrl router``, ``covrl scenarios``.
+
+``register(subparsers)`` adds these to the ``covrl`` command; ``python -m sim_server`` offers
+the same subcommands at top level (``python -m sim_server serve ...`` == ``covrl sim serve ...``).
+Each subparser sets ``func(args) -> int`` (the exit code).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import secrets
+import signal
+import sys
+import threading
+from typing import Any
+
+import numpy as np
+
+from protocol.keys import validate_id
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_ROUTER_LISTEN = "tcp/0.0.0.0:7447"
+LOG_LEVELS = ("debug", "info", "warning", "error")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``sim`` (with ``serve`` and ``list``), ``router`` and ``scenarios`` to ``subparsers``.
+
+    :param subparsers: the ``covrl`` command's subparsers
+    """
+    sim = subparsers.add_parser("sim", help="run or list coverage simulators", description="Run or list coverage simulators.")
+    sim_commands = sim.add_subparsers(dest="sim_command", metavar="COMMAND", required=True)
+    add_serve_parser(sim_commands)
+    add_list_parser(sim_commands)
+    add_router_parser(subparsers)
+    add_scenarios_parser(subparsers)
+
+
+# ---------------------------------------------------------------------- argument types
+
+
+def _sim_id(value: str) -> str:
+    try:
+        return validate_id(value, "simulator id")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _positive_int(value: str) -> int:
+    try:
+        number = int(value)
+    except ValueError:
+        number = 0
+    if number < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
+    return number
+
+
+def _non_negative_int(value: str) -> int:
+    try:
+        number = int(value)
+    except ValueError:
+        number = -1
+    if number < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value!r}")
+    return number
+
+
+def _setup_logging(level: str) -> None:
+    """Log to stderr, one line per record."""
+    logging.basicConfig(
+        level=level.upper(), stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+
+
+class StopSignal:
+    """Catches SIGINT and SIGTERM from the moment it is created (call from the main thread).
+
+    Installing the handlers before Zenoh opens means a signal at any point of the startup
+    still leads to a clean shutdown.
+    """
+
+    def __init__(self) -> None:
+        self.name: str | None = None
+        self._event = threading.Event()
+        signal.signal(signal.SIGINT, self._handle)
+        signal.signal(signal.SIGTERM, self._handle)
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        self.name = signal.Signals(signum).name
+        self._event.set()
+
+    def wait(self) -> str:
+        """Block until a signal arrives; return its name (e.g. ``"SIGTERM"``)."""
+        while not self._event.wait(0.5):
+            pass
+        return self.name or "signal"
+
+
+def describe_endpoints(listen: list[str] | None, connect: list[str] | None, config_file: str | None) -> str:
+    """How a ready line names where a process can be reached.
+
+    :return: the listen endpoints, else the connect endpoints, else the configuration used
+    """
+    if listen:
+        return ", ".join(listen)
+    if connect:
+        return "connect " + ", ".join(connect)
+    if config_file:
+        return f"the endpoints of {config_file}"
+    return "zenoh defaults (multicast scouting)"
+
+
+# ---------------------------------------------------------------------- sim serve
+
+
+def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``serve``: run a simulator until SIGINT/SIGTERM."""
+    from sim_server.server import DEFAULT_MAX_ENVS, DEFAULT_MAX_REQUEST_BYTES, DEFAULT_MAX_SESSIONS
+
+    parser = subparsers.add_parser(
+        "serve",
+        help="run a coverage simulator",
+        description="Run a coverage simulator serving the covrl protocol over Zenoh. Prints "
+        "'covrl-sim <id> ready on <endpoints>' once serving; stops cleanly on SIGINT/SIGTERM.",
+    )
+    parser.add_argument("--listen", action="append", metavar="EP", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--connect", action="append", metavar="EP", help="Zenoh endpoint to connect to, e.g. a router (repeatable)")
+    parser.add_argument("--id", type=_sim_id, default=None, metavar="NAME", help="simulator id (default: sim-<8 random hex>)")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file (endpoints above are added to it)")
+    parser.add_argument("--max-sessions", type=_positive_int, default=DEFAULT_MAX_SESSIONS, metavar="N", help="most sessions open at once (default %(default)s)")
+    parser.add_argument("--max-envs", type=_positive_int, default=DEFAULT_MAX_ENVS, metavar="N", help="most environments per session (default %(default)s)")
+    parser.add_argument("--max-request-bytes", type=_positive_int, default=DEFAULT_MAX_REQUEST_BYTES, metavar="N", help="largest request payload accepted (default %(default)s)")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default="info", help="log level of the stderr log (default %(default)s)")
+    parser.set_defaults(func=run_serve)
+    return parser
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """``serve``: run a simulator in this process until SIGINT/SIGTERM, then shut down cleanly.
+
+    Prints ``covrl-sim <id> ready on <endpoints>`` (flushed) once serving.
+
+    :return: 0 after a clean shutdown, 2 when Zenoh cannot be opened with the given options
+    """
+    from protocol.transport import open_zenoh
+    from sim_server.server import SIMULATOR_NAME, SimServer
+
+    stop = StopSignal()
+    _setup_logging(args.log_level)
+    logger = logging.getLogger("covrl.sim")
+    sim_id = args.id or f"sim-{secrets.token_hex(4)}"
+    try:
+        zsession = open_zenoh(connect=args.connect, listen=args.listen, config_file=args.zenoh_config)
+    except ValueError as exc:
+        print(f"covrl sim serve: {exc}", file=sys.stderr)
+        return 2
+    server = SimServer(
+        zsession,
+        sim_id,
+        max_sessions=args.max_sessions,
+        max_envs=args.max_envs,
+        max_request_bytes=args.max_request_bytes,
+    )
+    try:
+        server.start()
+        where = describe_endpoints(args.listen, args.connect, args.zenoh_config)
+        logger.info("simulator %s serving on %s", sim_id, where)
+        print(f"{SIMULATOR_NAME} {sim_id} ready on {where}", flush=True)
+        logger.info("received %s: shutting down", stop.wait())
+    finally:
+        server.close()
+        zsession.close()
+    logger.info("simulator %s stopped", sim_id)
+    return 0
+
+
+# ---------------------------------------------------------------------- sim list
+
+
+def add_list_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``list``: discover simulators and show their load."""
+    parser = subparsers.add_parser(
+        "list",
+        help="list the simulators reachable and their load",
+        description="Discover simulators (liveliness tokens), ask each for its status and print a table.",
+    )
+    parser.add_argument("--connect", action="append", metavar="EP", help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_CONNECT})")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
+    parser.add_argument("--timeout", type=float, default=2.0, metavar="SECONDS", help="discovery and status timeout (default %(default)s)")
+    parser.set_defaults(func=run_list)
+    return parser
+
+
+def query_status(zsession: Any, sim_id: str, timeout: float) -> dict[str, Any] | None:
+    """Ask simulator ``sim_id`` for its ``status`` with a raw query (no handshake needed).
+
+    :param zsession: an open Zenoh session
+    :param sim_id: the simulator id
+    :param timeout: seconds to wait for the reply
+    :return: the status reply, or None when the simulator did not answer with one
+    """
+    from protocol.codec import decode_map, encode
+    from protocol.keys import rpc_key
+
+    for reply in zsession.get(rpc_key(sim_id, "status"), payload=encode({}), timeout=timeout):
+        if reply.ok is not None:
+            try:
+                return decode_map(reply.ok.payload.to_bytes(), "status reply")
+            except Exception:
+                return None
+    return None
+
+
+def format_status_table(rows: list[tuple[str, dict[str, Any] | None]]) -> str:
+    """Render ``(sim_id, status or None)`` rows as an aligned text table.
+
+    :return: the table, a header line then one line per simulator
+    """
+    lines = [("ID", "SESSIONS", "ENVS", "STEPS/S")]
+    for sim_id, status in rows:
+        load = (status or {}).get("load") or {}
+        if status is None:
+            lines.append((sim_id, "-", "-", "no answer"))
+        else:
+            lines.append((sim_id, str(load.get("sessions", "?")), str(load.get("envs", "?")), f"{float(load.get('steps_per_second', 0.0)):.1f}"))
+    widths = [max(len(line[i]) for line in lines) for i in range(4)]
+    return "\n".join(
+        "  ".join(cell.ljust(width) if i == 0 else cell.rjust(width) for i, (cell, width) in enumerate(zip(line, widths)))
+        for line in lines
+    )
+
+
+def run_list(args: argparse.Namespace) -> int:
+    """``list``: print one line per simulator found: id, sessions, envs, steps/s.
+
+    :return: 0 (also when none is found: a hint is printed), 2 on bad Zenoh options
+    """
+    from protocol.client import discover_simulators
+    from protocol.transport import open_zenoh
+
+    connect = args.connect or ([] if args.zenoh_config else [DEFAULT_CONNECT])
+    try:
+        zsession = open_zenoh(connect=connect, config_file=args.zenoh_config)
+    except ValueError as exc:
+        print(f"covrl sim list: {exc}", file=sys.stderr)
+        return 2
+    try:
+        sim_ids = sorted(discover_simulators(zsession, timeout=args.timeout))
+        if not sim_ids:
+            where = ", ".join(connect) or args.zenoh_config
+            print(
+                f"no simulator found via {where}; start one with: covrl sim serve --listen {DEFAULT_CONNECT}",
+                file=sys.stderr,
+            )
+            return 0
+        print(format_status_table([(sim_id, query_status(zsession, sim_id, args.timeout)) for sim_id in sim_ids]))
+    finally:
+        zsession.close()
+    return 0
+
+
+# ---------------------------------------------------------------------- router
+
+
+def add_router_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``router``: run a Zenoh router in this process."""
+    parser = subparsers.add_parser(
+        "router",
+        help="run a Zenoh router that simulators and trainers connect to",
+        description="Run a Zenoh router in-process until SIGINT/SIGTERM. Prints "
+        "'covrl-router ready on <endpoints>' once listening.",
+    )
+    parser.add_argument("--listen", action="append", metavar="EP", help=f"endpoint to listen on (repeatable; default {DEFAULT_ROUTER_LISTEN})")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default="info", help="log level (default %(default)s)")
+    parser.set_defaults(func=run_router)
+    return parser
+
+
+def run_router(args: argparse.Namespace) -> int:
+    """``router``: open Zenoh in router mode and wait for SIGINT/SIGTERM.
+
+    :return: 0 after a clean shutdown, 2 when the router cannot start
+    """
+    import zenoh
+
+    from protocol.transport import make_config
+
+    stop = StopSignal()
+    _setup_logging(args.log_level)
+    logger = logging.getLogger("covrl.router")
+    listen = args.listen or ([] if args.zenoh_config else [DEFAULT_ROUTER_LISTEN])
+    try:
+        config = make_config(listen=listen, config_file=args.zenoh_config)
+        config.insert_json5("mode", '"router"')
+        zsession = zenoh.open(config)
+    except (ValueError, zenoh.ZError) as exc:
+        print(f"covrl router: cannot start the router on {listen}: {exc}", file=sys.stderr)
+        return 2
+    where = describe_endpoints(listen, None, args.zenoh_config)
+    print(f"covrl-router ready on {where}", flush=True)
+    logger.info("router listening on %s", where)
+    try:
+        logger.info("received %s: stopping the router", stop.wait())
+    finally:
+        zsession.close()
+    logger.info("router stopped")
+    return 0
+
+
+# ---------------------------------------------------------------------- scenarios
+
+
+def add_scenarios_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``scenarios``: write a JSON Lines file of completable random layouts."""
+    parser = subparsers.add_parser(
+        "scenarios",
+        help="generate a JSON Lines file of completable random layouts",
+        description="Draw completable random layouts with the paper's rule and write them as "
+        "JSON Lines (one Scenario per line), the format of create's 'scenarios' setting.",
+    )
+    parser.add_argument("--obstacles", type=_non_negative_int, required=True, metavar="K", help="obstacles per layout")
+    parser.add_argument("--count", type=_positive_int, required=True, metavar="N", help="number of layouts")
+    parser.add_argument("--seed", type=_non_negative_int, required=True, metavar="S", help="random seed (same seed, same layouts)")
+    parser.add_argument("--size", type=_positive_int, default=9, metavar="CELLS", help="grid width and height (default %(default)s)")
+    parser.add_argument("--out", metavar="FILE", help="output file, written atomically (default: stdout)")
+    parser.set_defaults(func=run_scenarios)
+    return parser
+
+
+def run_scenarios(args: argparse.Namespace) -> int:
+    """``scenarios``: draw ``--count`` completable layouts from ``np.random.default_rng(--seed)``.
+
+    :return: 0, or 2 when no such layout can be drawn (e.g. too many obstacles)
+    """
+    from sim_server.layouts import MAX_SIZE, MIN_SIZE, random_layout, write_scenarios
+
+    if not MIN_SIZE <= args.size <= MAX_SIZE:
+        print(f"covrl scenarios: --size must be in {MIN_SIZE}..{MAX_SIZE}, got {args.size}", file=sys.stderr)
+        return 2
+    rng = np.random.default_rng(args.seed)
+    try:
+        scenarios = [
+            random_layout(rng, args.size, args.size, args.obstacles, completable=True) for _ in range(args.count)
+        ]
+    except ValueError as exc:
+        print(f"covrl scenarios: {exc}", file=sys.stderr)
+        return 2
+    if args.out:
+        write_scenarios(args.out, scenarios)
+    else:
+        for scenario in scenarios:
+            sys.stdout.write(json.dumps(scenario.to_dict()) + "\n")
+        sys.stdout.flush()
+    return 0
