@@ -3,6 +3,7 @@
 The wire specification is ``PROTOCOL.md`` beside this file.
 """
 
+from protocol.client import RemoteSession, SimClient, discover_simulators
 from protocol.codec import ALLOWED_DTYPES, decode, decode_map, encode
 from protocol.errors import (
     CLIENT_ERROR_CODES,
@@ -27,9 +28,11 @@ from protocol.keys import (
     validate_id,
 )
 from protocol.spaces import box, discrete, validate_space
+from protocol.transport import make_config, open_zenoh, validate_endpoint
 from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible, parse_version
 
 __all__ = [
+    "RemoteSession", "SimClient", "discover_simulators",
     "ALLOWED_DTYPES", "decode", "decode_map", "encode",
     "CLIENT_ERROR_CODES", "ERROR_CODES", "ProtocolError", "RequestTimeout", "SimulatorLost",
     "SimulatorUnreachable",
@@ -37,5 +40,6 @@ __all__ = [
     "op_from_rpc_key", "rpc_key", "rpc_queryable", "sim_id_from_token", "sim_token",
     "stream_all", "stream_key", "validate_id",
     "box", "discrete", "validate_space",
+    "make_config", "open_zenoh", "validate_endpoint",
     "CAPABILITIES", "PROTOCOL_VERSION", "check_compatible", "parse_version",
 ]

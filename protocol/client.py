@@ -1,0 +1,409 @@
+"""Client side of the protocol: find a simulator, handshake, open sessions, reset and step.
+
+Usage::
+
+    from protocol.client import SimClient
+
+    with SimClient("tcp/127.0.0.1:7447") as client:
+        session = client.create(num_envs=8, width=9, height=9, obstacles=5, seed=0)
+        first = session.reset(seed=0)
+        out = session.step(np.zeros(session.num_envs, dtype=np.int64))
+        session.close()
+
+Every request is one Zenoh query on ``covrl/sim/{sim}/rpc/{op}``; the first reply is the
+answer (PROTOCOL.md sections 1 and 4). The client watches the simulator's liveliness token and,
+once it disappears, every request raises :class:`~protocol.errors.SimulatorLost`.
+"""
+
+from __future__ import annotations
+
+import secrets
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from protocol import keys
+from protocol.codec import decode, decode_map, encode
+from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
+from protocol.spaces import validate_space
+from protocol.transport import open_zenoh
+from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# ``create`` may draw many layouts, so it gets a longer timeout (PROTOCOL.md section 8).
+CREATE_TIMEOUT = 10.0
+# After a query ends with no reply at all, how long to wait for the liveliness DELETE that
+# tells a dead simulator from a silent one (the DELETE trails a crash by a few milliseconds).
+_LOST_GRACE = 0.5
+
+
+def discover_simulators(zsession: zenoh.Session, timeout: float = 1.0) -> list[str]:
+    """List the ids of the simulators alive, by a liveliness query on ``covrl/alive/sim/*``.
+
+    :param zsession: an open Zenoh session (see :func:`protocol.transport.open_zenoh`)
+    :param timeout: how long to wait for the answers, in seconds
+    :return: the simulator ids, sorted, without duplicates
+    """
+    found: set[str] = set()
+    for reply in zsession.liveliness().get(keys.SIM_TOKEN_ALL, timeout=timeout):
+        sample = reply.ok
+        if sample is None:
+            continue
+        try:
+            found.add(keys.sim_id_from_token(sample.key_expr))
+        except ValueError:
+            continue  # a token under covrl/alive/sim/ that is not a valid id: not ours
+    return sorted(found)
+
+
+def _serve_command(endpoints: list[str]) -> str:
+    """The command that starts a simulator the client would reach."""
+    listen = next((e for e in endpoints if e.startswith("tcp/")), DEFAULT_ENDPOINT)
+    return f"covrl sim serve --listen {listen}"
+
+
+class SimClient:
+    """A connection to one simulator.
+
+    Opens Zenoh, declares the client's liveliness token, waits for the simulator's token,
+    sends ``hello`` and keeps watching the simulator: when its token disappears the client is
+    *lost* and every later request raises :class:`SimulatorLost`.
+
+    :param connect: endpoint(s) to connect to; ``None`` relies on Zenoh scouting (LAN multicast
+        or the configuration file)
+    :param sim_id: the simulator to use; ``None`` takes the first simulator seen
+    :param zenoh_config: a Zenoh JSON5 configuration file; ``connect`` is added on top
+    :param timeout: query timeout in seconds (``create`` uses at least ``CREATE_TIMEOUT``)
+    :param discover_timeout: how long to wait for the simulator to appear, in seconds
+    :param client_id: this client's id; default ``"client-"`` + 16 random hex characters
+    :raises SimulatorUnreachable: when no (matching) simulator answers in ``discover_timeout``
+    :raises ProtocolError: code ``version_mismatch`` when the simulator refuses our protocol
+    :raises ValueError: on a malformed endpoint or id
+    """
+
+    def __init__(
+        self,
+        connect: str | Sequence[str] | None = DEFAULT_ENDPOINT,
+        *,
+        sim_id: str | None = None,
+        zenoh_config: str | None = None,
+        timeout: float = 5.0,
+        discover_timeout: float = 5.0,
+        client_id: str | None = None,
+    ) -> None:
+        self.endpoints: list[str] = [connect] if isinstance(connect, str) else list(connect or [])
+        self.timeout = float(timeout)
+        self.client_id: str = keys.validate_id(
+            client_id if client_id is not None else f"client-{secrets.token_hex(8)}", "client id"
+        )
+        wanted = keys.validate_id(sim_id, "simulator id") if sim_id is not None else None
+        self.sim_id: str = ""
+        self.hello: dict[str, Any] = {}
+        self._closed = False
+        self._lost = threading.Event()
+        self._seen: list[str] = []  # simulator ids whose token is alive, in order of arrival
+        self._seen_changed = threading.Condition()
+        self._queriers: dict[str, zenoh.Querier] = {}
+        self._sessions: dict[str, RemoteSession] = {}
+        self._token = self._watcher = None
+
+        self._zenoh = open_zenoh(connect=self.endpoints, config_file=zenoh_config)
+        try:
+            self._token = self._zenoh.liveliness().declare_token(keys.client_token(self.client_id))
+            self._watcher = self._zenoh.liveliness().declare_subscriber(
+                keys.SIM_TOKEN_ALL, self._on_sim_token, history=True
+            )
+            self._wait_for_simulator(wanted, float(discover_timeout))
+            self.hello = self._handshake()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- discovery and liveness -------------------------------------------------------------
+
+    def _on_sim_token(self, sample: zenoh.Sample) -> None:
+        """Liveliness callback (Zenoh thread): track simulators; detect the loss of ours."""
+        try:
+            sim = keys.sim_id_from_token(sample.key_expr)
+        except ValueError:
+            return
+        with self._seen_changed:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if sim not in self._seen:
+                    self._seen.append(sim)
+            else:
+                if sim in self._seen:
+                    self._seen.remove(sim)
+                if sim == self.sim_id:
+                    self._lost.set()
+            self._seen_changed.notify_all()
+
+    def _wait_for_simulator(self, wanted: str | None, discover_timeout: float) -> str:
+        """Block until the wanted simulator's token (or any, if ``wanted`` is None) is seen."""
+
+        def found() -> str | None:
+            if wanted is None:
+                return self._seen[0] if self._seen else None
+            return wanted if wanted in self._seen else None
+
+        with self._seen_changed:
+            sim = self._seen_changed.wait_for(found, timeout=discover_timeout)
+            others = list(self._seen)
+            if sim is not None:
+                self.sim_id = sim  # under the lock: a DELETE from now on marks us lost
+                return sim
+        where = ", ".join(self.endpoints) if self.endpoints else "Zenoh scouting (no --connect)"
+        which = f"simulator {wanted!r}" if wanted is not None else "no covrl simulator"
+        seen = f" (simulators seen: {', '.join(others)})" if others else ""
+        raise SimulatorUnreachable(
+            f"{which} {'not ' if wanted is not None else ''}found via {where} within "
+            f"{discover_timeout:g} s{seen}. Is a simulator running there? "
+            f"start one with: {_serve_command(self.endpoints)}"
+        )
+
+    def _handshake(self) -> dict[str, Any]:
+        """Send ``hello`` and check the simulator's protocol version."""
+        request = {
+            "protocol": PROTOCOL_VERSION,
+            "client": self.client_id,
+            "capabilities": list(CAPABILITIES),
+        }
+        try:
+            reply = self.request("hello", request)
+        except RequestTimeout as exc:
+            raise SimulatorUnreachable(
+                f"simulator {self.sim_id!r} is announced but did not answer hello: {exc.message}"
+            ) from None
+        check_compatible(PROTOCOL_VERSION, reply.get("protocol", ""))
+        return reply
+
+    @property
+    def lost(self) -> bool:
+        """Whether the simulator's liveliness token has disappeared."""
+        return self._lost.is_set()
+
+    def _lost_error(self) -> SimulatorLost:
+        return SimulatorLost(
+            f"simulator {self.sim_id!r} is gone: its liveliness token {keys.sim_token(self.sim_id)} "
+            "disappeared (it stopped, crashed, or the network to it failed) and its sessions are "
+            f"lost. Start it again ({_serve_command(self.endpoints)}) and open a new SimClient"
+        )
+
+    # -- requests ---------------------------------------------------------------------------
+
+    def _querier(self, op: str) -> zenoh.Querier:
+        """The Querier of ``op`` with the default timeout, declared once (the key is reused)."""
+        querier = self._queriers.get(op)
+        if querier is None:
+            querier = self._zenoh.declare_querier(
+                keys.rpc_key(self.sim_id, op),
+                timeout=self.timeout,
+                # Deliver the (single) reply at once instead of at the end of the query.
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+            self._queriers[op] = querier
+        return querier
+
+    def request(self, op: str, payload: dict[str, Any], timeout: float | None = None) -> dict:
+        """Send one raw request and return the decoded reply map.
+
+        The payload is sent as is (add ``"client"`` yourself where the operation needs it).
+
+        :param op: operation name (``"hello"``, ``"create"``, ``"reset"``, ``"step"``, ...)
+        :param payload: the request map; NumPy arrays are encoded as Arrays
+        :param timeout: seconds to wait for the reply; default: the client's ``timeout``
+        :return: the reply map (Arrays decoded to read-only NumPy arrays)
+        :raises ProtocolError: with the simulator's ``code`` and ``message`` on an err reply
+        :raises SimulatorLost: when the simulator's token is gone (before or during the request)
+        :raises RequestTimeout: when no reply arrives in time
+        """
+        if self._lost.is_set():
+            raise self._lost_error()
+        if self._closed:
+            raise ProtocolError("bad_request", "this SimClient is closed; open a new one")
+        data = encode(payload)
+        if timeout is None:
+            replies = self._querier(op).get(payload=data)
+        else:
+            replies = self._zenoh.get(
+                keys.rpc_key(self.sim_id, op),
+                payload=data,
+                timeout=timeout,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+        try:
+            reply = replies.recv()
+        except zenoh.ZError:  # the query ended without any reply
+            reply = None
+        if reply is not None:
+            sample = reply.ok
+            if sample is not None:
+                return decode_map(sample.payload.to_bytes(), f"{op} reply")
+            raw = reply.err.payload.to_bytes()
+            try:
+                error = decode(raw)
+            except ProtocolError:
+                error = None  # not MessagePack: an error raised by Zenoh itself ("Timeout")
+            if isinstance(error, dict):
+                raise ProtocolError.from_dict(error)
+            if self._lost.is_set():
+                raise self._lost_error()
+            waited = self.timeout if timeout is None else timeout
+            raise RequestTimeout(
+                f"simulator {self.sim_id!r} did not answer {op!r} within {waited:g} s "
+                f"(Zenoh: {raw[:80].decode('utf-8', 'replace')}); it may be overloaded or "
+                "stuck: check its log, or raise the client's timeout"
+            )
+        # No reply at all: the simulator died (its token DELETE is a few ms behind) or did
+        # not serve the query.
+        if self._lost.wait(_LOST_GRACE):
+            raise self._lost_error()
+        raise RequestTimeout(
+            f"simulator {self.sim_id!r} sent no reply to {op!r}: no queryable answered on "
+            f"{keys.rpc_key(self.sim_id, op)}. It may be shutting down; check that it is running"
+        )
+
+    # -- operations -------------------------------------------------------------------------
+
+    def create(self, **settings: Any) -> RemoteSession:
+        """Open a session on the simulator (PROTOCOL.md section 4.2).
+
+        :param settings: any of the Settings keys (``width``, ``height``, ``obstacles``,
+            ``scenarios``, ``num_envs``, ``seed``, ``max_steps``, ``observation``, ``reward``,
+            ``autoreset``, ``completable``, ``initial_coverage``); omitted keys take defaults
+        :return: the new session (reset it before stepping)
+        :raises ProtocolError: e.g. ``invalid_settings`` or ``limit_reached``
+        """
+        reply = self.request(
+            "create",
+            {"client": self.client_id, "settings": settings},
+            timeout=max(self.timeout, CREATE_TIMEOUT),
+        )
+        session = RemoteSession(self, reply)
+        self._sessions[session.id] = session
+        return session
+
+    def status(self) -> dict[str, Any]:
+        """Ask the simulator for its status (PROTOCOL.md section 4.6).
+
+        :return: the status reply (simulator, protocol, sessions, load)
+        """
+        return self.request("status", {})
+
+    def close(self) -> None:
+        """Close the open sessions (best effort), withdraw the client token, close Zenoh.
+
+        Safe to call more than once.
+        """
+        if self._closed:
+            return
+        if not self._lost.is_set() and self.hello:
+            for session in list(self._sessions.values()):
+                try:
+                    session.close()
+                except ProtocolError:
+                    pass  # the simulator frees them anyway when our token disappears
+        self._closed = True
+        for entity in (*self._queriers.values(), self._watcher, self._token):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    pass
+        self._queriers.clear()
+        self._zenoh.close()
+
+    def __enter__(self) -> SimClient:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "lost" if self.lost else ("closed" if self._closed else "open")
+        return f"SimClient(sim_id={self.sim_id!r}, client_id={self.client_id!r}, {state})"
+
+
+class RemoteSession:
+    """A session opened on a simulator by :meth:`SimClient.create`.
+
+    :param client: the client that created it
+    :param reply: the ``create`` reply
+    :ivar id: the session id (a secret: it grants access to the session)
+    :ivar num_envs: number of environments stepped together
+    :ivar observation_space: the observation Space map (see :mod:`protocol.spaces`)
+    :ivar action_space: the action Space map
+    :ivar settings: the settings in force, defaults filled in
+    """
+
+    def __init__(self, client: SimClient, reply: dict[str, Any]) -> None:
+        try:
+            self.id: str = keys.validate_id(reply["session"], "session id")
+            self.num_envs: int = int(reply["num_envs"])
+            self.observation_space: dict[str, Any] = validate_space(reply["observation_space"])
+            self.action_space: dict[str, Any] = validate_space(reply["action_space"])
+            self.settings: dict[str, Any] = reply["settings"]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ProtocolError(
+                "bad_request", f"the simulator sent a malformed create reply ({exc!r})"
+            ) from None
+        self.client = client
+        self.closed = False
+        # Step requests differ only in their actions: build the map once and reuse it.
+        self._step_request: dict[str, Any] = {
+            "client": client.client_id,
+            "session": self.id,
+            "actions": None,
+        }
+
+    def reset(self, seed: int | None = None, index: Sequence[int] | None = None) -> dict:
+        """Reset environments (PROTOCOL.md section 4.3).
+
+        :param seed: re-seeds the session's layout generator first (``None``: keep it)
+        :param index: environments to reset (``None``: all of them)
+        :return: the reset reply: ``obs``, ``info`` and ``index``
+        """
+        return self.client.request(
+            "reset",
+            {
+                "client": self.client.client_id,
+                "session": self.id,
+                "seed": None if seed is None else int(seed),
+                "index": None if index is None else [int(i) for i in index],
+            },
+        )
+
+    def step(self, actions: np.ndarray) -> dict:
+        """Step every environment once (PROTOCOL.md section 4.4).
+
+        :param actions: one integer action per environment, shape ``(num_envs,)``
+        :return: the step reply: ``obs``, ``reward``, ``terminated``, ``truncated``, ``info``,
+            ``final``, ``reset``
+        :raises ProtocolError: ``wrong_action_count``, ``invalid_action``, ``needs_reset``, ...
+        """
+        request = self._step_request
+        request["actions"] = actions if isinstance(actions, np.ndarray) else np.asarray(actions)
+        return self.client.request("step", request)
+
+    def close(self) -> None:
+        """Close the session on the simulator. Safe to call more than once."""
+        if self.closed:
+            return
+        self.closed = True
+        self.client._sessions.pop(self.id, None)
+        self.client.request("close", {"client": self.client.client_id, "session": self.id})
+
+    def __enter__(self) -> RemoteSession:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return (
+            f"RemoteSession(id={self.id[:8]!r}..., num_envs={self.num_envs}, "
+            f"sim_id={self.client.sim_id!r})"
+        )
