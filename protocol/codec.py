@@ -24,7 +24,6 @@ ALLOWED_DTYPES: tuple[str, ...] = (
     "|b1", "|u1", "|i1", "<i2", "<u2", "<i4", "<u4", "<i8", "<u8", "<f4", "<f8",
 )
 _DTYPES: dict[str, np.dtype] = {name: np.dtype(name) for name in ALLOWED_DTYPES}
-_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 
 
 def _default(obj: Any) -> Any:
@@ -68,17 +67,18 @@ def _bad_array(obj: dict, reason: str) -> ProtocolError:
 
 def _object_hook(obj: dict) -> Any:
     """msgpack hook: turn Array maps into validated NumPy arrays, leave other maps alone."""
-    if len(obj) != 3 or obj.keys() != _ARRAY_KEYS:
+    if len(obj) != 3 or "data" not in obj or "shape" not in obj or "dtype" not in obj:
         return obj
     name, shape, data = obj["dtype"], obj["shape"], obj["data"]
-    dtype = _DTYPES.get(name) if isinstance(name, str) else None
+    dtype = _DTYPES.get(name) if type(name) is str else None
     if dtype is None:
         raise _bad_array(obj, f"dtype must be one of {', '.join(ALLOWED_DTYPES)}")
-    if not isinstance(shape, list) or not all(
-        type(dim) is int and dim >= 0 for dim in shape
-    ):
+    if type(shape) is not list:
         raise _bad_array(obj, "shape must be a list of non-negative integers")
-    if not isinstance(data, bytes):
+    for dim in shape:
+        if type(dim) is not int or dim < 0:
+            raise _bad_array(obj, "shape must be a list of non-negative integers")
+    if type(data) is not bytes:
         raise _bad_array(obj, "data must be msgpack bin (raw bytes)")
     expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:
