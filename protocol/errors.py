@@ -111,6 +111,9 @@ class SimulatorLost(ProtocolError):
 class RequestTimeout(ProtocolError):
     """The simulator is alive but did not answer a request in time. Code ``"timeout"``.
 
+    The simulator may still execute the request later (e.g. a step), so the session's state is
+    unknown afterwards: reset it, or create a new session.
+
     :param message: which operation timed out, after how long, and what to do
     """
 
