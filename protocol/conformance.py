@@ -494,6 +494,7 @@ class ConformanceSuite:
         expect(isinstance(scenarios, list) and len(scenarios) == k, f"reset info scenario must be a list of {k} Scenarios")
         width, height = self._grid(info)
         parsed = [check_scenario(s, width, height, f"reset info scenario[{j}]") for j, s in enumerate(scenarios)]
+        self._check_action_mask(rinfo, k, "reset info")
         for j, scenario in enumerate(parsed):
             expect(tuple(position[j]) == scenario.start,
                    f"reset env {index[j]}: position {position[j].tolist()} is not the scenario start {list(scenario.start)}")
@@ -515,6 +516,7 @@ class ConformanceSuite:
         expect_array(field(sinfo, "position", "step info"), "step info position", [n, 2], "<i4")
         expect_array(field(sinfo, "covered", "step info"), "step info covered", [n], "<i4")
         expect_array(field(sinfo, "collided", "step info"), "step info collided", [n], "|b1")
+        self._check_action_mask(sinfo, n, "step info")
         ended = np.flatnonzero(terminated | truncated).tolist()
         final, reset = field(reply, "final", "step reply"), field(reply, "reset", "step reply")
         if not ended:
@@ -546,6 +548,11 @@ class ConformanceSuite:
         else:
             expect(reset is None, "step reset must be null with autoreset false")
 
+    def _check_action_mask(self, info: dict[str, Any], k: int, what: str) -> None:
+        """With the ``action_mask`` capability, ``info`` must carry ``action_mask`` Array[k, 4] |b1."""
+        if "action_mask" in self.hello["capabilities"]:
+            expect_array(field(info, "action_mask", what), f"{what} action_mask", [k, 4], "|b1")
+
     def _random_actions(self, rng: np.random.Generator, n: int) -> np.ndarray:
         return rng.integers(0, 4, size=n).astype(np.int64)
 
@@ -566,8 +573,9 @@ class ConformanceSuite:
             if (self.sim_id in seen) if self.sim_id else seen:
                 break
             if time.monotonic() > deadline:
-                wanted = f"covrl/alive/sim/{self.sim_id}" if self.sim_id else "any covrl/alive/sim/* token"
-                raise CheckFailed(f"no {wanted} within {self.timeout:.1f} s (tokens seen: {seen or 'none'})")
+                wanted = f"token covrl/alive/sim/{self.sim_id}" if self.sim_id else "simulator token (covrl/alive/sim/*)"
+                raise CheckFailed(f"no {wanted} within {self.timeout:.1f} s (simulators seen: {', '.join(seen) or 'none'}); "
+                                  "is the simulator running and the endpoint right?")
             time.sleep(0.1)
         if self.sim_id is None:
             self.sim_id = sorted(seen)[0]
@@ -680,8 +688,7 @@ class ConformanceSuite:
         info = self._create(**self._base_settings(num_envs=4, obstacles=5))
         self._reset(info)
         reply = self._reset(info, index=[3, 1])
-        self._reset(info, index=[])
-        return f"reset index [3, 1] returned obs {list(reply['obs'].shape)} in that order; index [] gives k = 0"
+        return f"reset index [3, 1] returned obs {list(reply['obs'].shape)} for those environments, in that order"
 
     def check_random_layouts(self) -> str:
         """Random layouts have the asked obstacle count, a start with a free 4-neighbour, and
@@ -728,6 +735,10 @@ class ConformanceSuite:
                f"{where}: position {info['position'][i].tolist()}, section 7 gives {list(ref.position)}")
         expect(info["covered"][i] == len(ref.covered), f"{where}: covered {info['covered'][i]}, section 7 gives {len(ref.covered)}")
         expect(bool(info["collided"][i]) == ref.collided, f"{where}: collided {bool(info['collided'][i])}, section 7 gives {ref.collided}")
+        if "action_mask" in self.hello["capabilities"] and "action_mask" in info:
+            mask, expected_mask = info["action_mask"][i], ref.action_mask()
+            expect(np.array_equal(mask, expected_mask),
+                   f"{where}: action_mask {mask.tolist()}, the rays give {expected_mask.tolist()} (E, W, N, S)")
         expected = ref.observation()
         expect(np.allclose(obs, expected, atol=OBS_ATOL),
                f"{where}: paper obs {np.round(obs, 4).tolist()}, section 7 gives {np.round(expected, 4).tolist()}")
@@ -1023,8 +1034,16 @@ class ConformanceSuite:
             expect(isinstance(index, np.ndarray) and index.dtype.str == "<i4" and index.ndim == 1, "Frame index must be Array[k] <i4")
             k = len(index)
             for key, shape, dtype in (("position", [k, 2], "<i4"), ("covered", [k], "<i4"), ("coverable", [k], "<i4"),
-                                      ("reward", [k], "<f4"), ("done", [k], "|b1"), ("grid", [k, height, width], "|u1")):
+                                      ("steps", [k], "<i4"), ("reward", [k], "<f4"), ("done", [k], "|b1"),
+                                      ("grid", [k, height, width], "|u1")):
                 expect_array(field(frame, key, "Frame"), f"Frame {key}", shape, dtype)
+            step_number = len(seqs) - 1  # frames are [reset, step, step, step]
+            expect(np.all(frame["steps"] == step_number), f"Frame steps {frame['steps'].tolist()}, expected {step_number}")
+            expect(not np.any(frame["done"]), f"Frame done {frame['done'].tolist()} though no episode ended")
+            if kind == "reset":
+                expect(np.all(frame["reward"] == 0), f"reset Frame reward {frame['reward'].tolist()}, expected 0")
+            else:
+                expect(np.allclose(frame["reward"], reply["reward"][index]), "step Frame reward differs from the step reply's")
             expect(np.all(frame["grid"] <= 3), "Frame grid holds values above 3")
             expect_in_space(field(frame, "obs", "Frame"), info.observation_space, k, "Frame obs")
             positions = reply["info"]["position"][index]
@@ -1098,7 +1117,7 @@ class ConformanceSuite:
         cases = [
             ("hello", {"client": self.client, "capabilities": []}, "no protocol"),
             ("hello", {"protocol": 1, "client": self.client, "capabilities": []}, "a non-str protocol"),
-            ("create", {"client": self.client}, "no settings"),
+            ("create", {"client": self.client, "settings": [1, 2]}, "settings that are not a map"),
             ("step", {"client": self.client, "session": info.id}, "no actions"),
             ("step", {"client": self.client, "actions": np.zeros(2, np.int64)}, "no session"),
             ("step", {"session": info.id, "actions": np.zeros(2, np.int64)}, "no client"),

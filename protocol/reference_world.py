@@ -177,6 +177,14 @@ class ReferenceEnv:
         truncated = not terminated and self.length >= self.max_steps
         return StepOutcome(reward, terminated, truncated, self.collided, success)
 
+    def action_mask(self) -> np.ndarray:
+        """The ``action_mask`` of the current state: move ``a`` is false when its ray sees an obstacle.
+
+        :return: bool array of shape ``(4,)`` in action order (east, west, north, south)
+        """
+        x, y = self.position
+        return np.array([(x + dx, y + dy) not in self.scenario.obstacles for dx, dy in MOVES], dtype=bool)
+
     def observation(self) -> np.ndarray:
         """The ``paper`` observation of the current state.
 
