@@ -14,6 +14,7 @@ import secrets
 import signal
 import sys
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -189,9 +190,45 @@ def add_list_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     )
     parser.add_argument("--connect", action="append", metavar="EP", help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_CONNECT})")
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
-    parser.add_argument("--timeout", type=float, default=2.0, metavar="SECONDS", help="discovery and status timeout (default %(default)s)")
+    parser.add_argument("--timeout", type=float, default=2.0, metavar="SECONDS", help="seconds to watch for simulators, and to wait for each status (default %(default)s)")
     parser.set_defaults(func=run_list)
     return parser
+
+
+def discover(zsession: Any, duration: float) -> list[str]:
+    """Collect the simulator ids whose liveliness token is seen during ``duration`` seconds.
+
+    A liveliness subscriber with history is used rather than a one-off liveliness ``get``: right
+    after Zenoh opens, the tokens known to a router may not have reached this process yet, and a
+    ``get`` would miss them.
+
+    :param zsession: an open Zenoh session
+    :param duration: how long to watch, in seconds
+    :return: the ids alive at the end, sorted
+    """
+    import zenoh
+
+    from protocol.keys import SIM_TOKEN_ALL, sim_id_from_token
+
+    alive: set[str] = set()
+    lock = threading.Lock()
+
+    def on_token(sample: Any) -> None:
+        try:
+            sim_id = sim_id_from_token(sample.key_expr)
+        except ValueError:
+            return
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(sim_id)
+            else:
+                alive.discard(sim_id)
+
+    subscriber = zsession.liveliness().declare_subscriber(SIM_TOKEN_ALL, on_token, history=True)
+    time.sleep(duration)
+    subscriber.undeclare()
+    with lock:
+        return sorted(alive)
 
 
 def query_status(zsession: Any, sim_id: str, timeout: float) -> dict[str, Any] | None:
@@ -238,7 +275,6 @@ def run_list(args: argparse.Namespace) -> int:
 
     :return: 0 (also when none is found: a hint is printed), 2 on bad Zenoh options
     """
-    from protocol.client import discover_simulators
     from protocol.transport import open_zenoh
 
     connect = args.connect or ([] if args.zenoh_config else [DEFAULT_CONNECT])
@@ -248,7 +284,7 @@ def run_list(args: argparse.Namespace) -> int:
         print(f"covrl sim list: {exc}", file=sys.stderr)
         return 2
     try:
-        sim_ids = sorted(discover_simulators(zsession, timeout=args.timeout))
+        sim_ids = discover(zsession, args.timeout)
         if not sim_ids:
             where = ", ".join(connect) or args.zenoh_config
             print(

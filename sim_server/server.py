@@ -61,8 +61,9 @@ def _package_version() -> str:
 class SessionStream:
     """A session's step stream: a Zenoh publisher that only publishes while someone listens.
 
-    A matching listener keeps a flag up to date, so a step with no subscriber costs one
-    attribute read (PROTOCOL.md section 6).
+    Whether a subscriber matches is read from the publisher's matching status before each
+    frame is built (well under a microsecond), so a step nobody watches costs nothing more
+    (PROTOCOL.md section 6). Polling it needs no matching-listener thread per session.
 
     :param zsession: the server's Zenoh session
     :param key: the stream key expression ``covrl/sim/{sim}/stream/{session}``
@@ -73,17 +74,11 @@ class SessionStream:
         self.session_id = session_id
         self.seq = 0
         self._publisher = zsession.declare_publisher(key)
-        self._matching = False
-        self._listener = self._publisher.declare_matching_listener(self._on_matching)
-        self._matching = self._publisher.matching_status.matching
-
-    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
-        self._matching = status.matching
 
     @property
     def active(self) -> bool:
         """Whether a subscriber currently matches the stream key."""
-        return self._matching
+        return self._publisher.matching_status.matching
 
     def publish(self, frame: dict[str, Any]) -> None:
         """Publish one Frame, adding ``session`` and ``seq`` (call with the session lock held).
@@ -96,12 +91,11 @@ class SessionStream:
         self._publisher.put(encode(frame))
 
     def close(self) -> None:
-        """Undeclare the matching listener and the publisher."""
-        for entity in (self._listener, self._publisher):
-            try:
-                entity.undeclare()
-            except Exception:  # the Zenoh session may already be closed
-                logger.debug("undeclaring a stream entity failed", exc_info=True)
+        """Undeclare the publisher."""
+        try:
+            self._publisher.undeclare()
+        except Exception:  # the Zenoh session may already be closed
+            logger.debug("undeclaring a stream publisher failed", exc_info=True)
 
 
 class SimServer:
@@ -182,7 +176,7 @@ class SimServer:
         """Answer one query with exactly one reply or err reply, whatever happens."""
         try:
             payload = query.payload
-            result = self.handle(op_from_rpc_key(query.key_expr), payload.to_bytes() if payload is not None else b"")
+            result = self.handle(op_from_rpc_key(query.key_expr), payload if payload is not None else b"")
             self._send(query, ok=encode(result))
         except ProtocolError as exc:
             self._send(query, error=exc.to_dict())
@@ -230,11 +224,11 @@ class SimServer:
 
     # ------------------------------------------------------------------ dispatch
 
-    def handle(self, op: str, payload: bytes) -> dict[str, Any]:
-        """Answer one request: check its size, decode it and run operation ``op``.
+    def handle(self, op: str, payload: bytes | zenoh.ZBytes) -> dict[str, Any]:
+        """Answer one request: check its size, then decode it and run operation ``op``.
 
         :param op: the operation (last chunk of the query's key expression)
-        :param payload: the raw request payload
+        :param payload: the raw request payload (its size is checked before it is copied)
         :return: the reply map (encoded by the caller)
         :raises ProtocolError: the error to send back
         """
@@ -252,7 +246,8 @@ class SimServer:
                 f"{self.max_request_bytes} (limits.max_request_bytes); send less per request "
                 "or start the simulator with a larger --max-request-bytes",
             )
-        return operation(decode_map(payload, f"{op} request"))
+        data = payload if isinstance(payload, bytes) else payload.to_bytes()
+        return operation(decode_map(data, f"{op} request"))
 
     def _hello(self, request: dict[str, Any]) -> dict[str, Any]:
         check_compatible(_field(request, "hello", "protocol", str), PROTOCOL_VERSION)
@@ -283,9 +278,7 @@ class SimServer:
             raise ProtocolError(
                 "bad_request", f"create field 'settings' must be a map, got {type(settings).__name__}"
             )
-        with self._handshaken_lock:
-            handshaken = client in self._handshaken
-        if not handshaken:
+        if not self._is_handshaken(client):
             raise ProtocolError(
                 "no_handshake",
                 f"client {client!r} has not completed a hello with this simulator; send hello first",
@@ -296,6 +289,10 @@ class SimServer:
         except Exception:
             self.sessions.close(client, session.id)
             raise
+        if not self._is_handshaken(client):
+            # The client's token disappeared while the world was being built: do not leak it.
+            self.sessions.close(client, session.id)
+            raise ProtocolError("no_handshake", f"client {client!r} went away during create; send hello again")
         world = session.world
         logger.info(
             "session %s created: client=%s num_envs=%d size=%dx%d obstacles=%d observation=%s",
@@ -356,6 +353,10 @@ class SimServer:
         return {"simulator": dict(self.info), "protocol": PROTOCOL_VERSION, "sessions": sessions, "load": load}
 
     # ------------------------------------------------------------------ helpers
+
+    def _is_handshaken(self, client: str) -> bool:
+        with self._handshaken_lock:
+            return client in self._handshaken
 
     def _session(self, request: dict[str, Any], op: str) -> Session:
         """The session a reset/step request names, owned by the requesting client."""

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable
 
 import numpy as np
@@ -320,6 +321,25 @@ def test_two_clients_with_sessions_at_once(client: RawClient, sim_server: tuple[
         assert all(len(entry["session"]) == 8 for entry in status["sessions"])
 
 
+def test_concurrent_requests_each_get_exactly_one_reply(client: RawClient):
+    session = client.create(num_envs=2, obstacles=3, seed=0)["session"]
+    assert client.request("reset", session_request(client, session)).ok
+    step = session_request(client, session, actions=actions(0, 2))
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        replies = list(pool.map(lambda _: client.request("step", step), range(40)))
+    assert all(reply.ok for reply in replies), [r.value for r in replies if not r.ok][:3]
+    assert sessions_of(client, client.client_id)[0]["steps"] == 80
+
+    # Steps racing a close: each gets one reply, ok before the close and closed_session after.
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        steps = [pool.submit(client.request, "step", step) for _ in range(20)]
+        closing = pool.submit(client.request, "close", session_request(client, session))
+        codes = {future.result().code for future in steps}
+    assert closing.result().ok
+    assert codes <= {None, "closed_session"}
+    assert_serving(client)
+
+
 def test_sessions_of_a_client_that_went_away_are_freed(client: RawClient, sim_server: tuple[str, str]):
     endpoint, sim_id = sim_server
     leaver = RawClient(endpoint, sim_id)
@@ -349,6 +369,10 @@ def test_stream_frames_reach_a_subscriber(client: RawClient, sim_server: tuple[s
     endpoint, sim_id = sim_server
     created = client.create(num_envs=2, width=6, height=5, seed=3)
     session = created["session"]
+    # Steps nobody watches publish nothing: the first frame a subscriber gets later has seq 0.
+    assert client.request("reset", session_request(client, session)).ok
+    for _ in range(3):
+        assert client.request("step", session_request(client, session, actions=actions(0, 1))).ok
     frames: list[dict[str, Any]] = []
     everything: list[dict[str, Any]] = []
     viewer = zenoh_session(endpoint)
@@ -364,7 +388,7 @@ def test_stream_frames_reach_a_subscriber(client: RawClient, sim_server: tuple[s
 
     poll(stepped_and_received, "stream frames")
     seqs = [frame["seq"] for frame in frames]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert seqs == list(range(len(seqs)))
     frame = frames[-1]
     assert frame["session"] == session and frame["kind"] == "step"
     assert frame["index"].tolist() == [0, 1]
