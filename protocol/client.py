@@ -145,6 +145,7 @@ class SimClient:
         """Block until the wanted simulator's token (or any, if ``wanted`` is None) is seen."""
 
         def found() -> str | None:
+            """The simulator to use, if its token has been seen."""
             if wanted is None:
                 return self._seen[0] if self._seen else None
             return wanted if wanted in self._seen else None
