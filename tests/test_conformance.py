@@ -1,0 +1,248 @@
+"""The conformance suite against both simulators, and against servers that break the protocol.
+
+- covrl's simulator (``python -m sim_server serve``) and the independent example simulator
+  (``examples/minimal_sim/minimal_sim.py``) must pass every check;
+- ``covrl conformance`` as a command exits 0 and prints the checks;
+- a deliberately broken queryable, and the example simulator with its seeding broken, make the
+  suite fail and name the failing checks (so a passing run means something).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+from typing import Any, Iterator
+
+import pytest
+import zenoh
+
+from conftest import REPO_ROOT, free_port, unique_id
+from protocol.codec import encode
+from protocol.conformance import CheckFailed, CheckResult, ConformanceSuite, all_passed, format_results, run_conformance
+from protocol.keys import rpc_queryable, sim_token
+from protocol.transport import open_zenoh
+from protocol.version import PROTOCOL_VERSION
+
+MINIMAL_SIM = REPO_ROOT / "examples" / "minimal_sim" / "minimal_sim.py"
+READY_TIMEOUT = 30.0
+EXIT_TIMEOUT = 15.0
+
+
+def failures(results: list[CheckResult]) -> str:
+    """The failed checks, one per line, for assertion messages."""
+    return "\n".join(f"{r.name}: {r.reason}" for r in results if not r.passed)
+
+
+def run_command(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    """Run ``python -m covrl <args>`` from the repository root and capture its output."""
+    return subprocess.run([sys.executable, "-m", "covrl", *args], cwd=REPO_ROOT, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+@pytest.fixture
+def minimal_sim() -> Iterator[tuple[str, str]]:
+    """The example simulator as a subprocess on a free loopback port: ``(endpoint, sim_id)``.
+
+    It must print the ready line, and exit 0 on SIGTERM at teardown.
+    """
+    endpoint, sim_id = f"tcp/127.0.0.1:{free_port()}", unique_id("minimal")
+    process = subprocess.Popen([sys.executable, str(MINIMAL_SIM), "--listen", endpoint, "--id", sim_id],
+                               cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    lines: queue.Queue[str | None] = queue.Queue()
+    output: list[str] = []
+
+    def drain() -> None:
+        for line in process.stdout:
+            output.append(line)
+            lines.put(line.rstrip("\n"))
+        lines.put(None)
+
+    threading.Thread(target=drain, daemon=True).start()
+    try:
+        while True:
+            line = lines.get(timeout=READY_TIMEOUT)
+            assert line is not None, f"minimal_sim exited before its ready line:\n{''.join(output)}"
+            if line == f"covrl-sim {sim_id} ready on {endpoint}":
+                break
+        yield endpoint, sim_id
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+        code = process.wait(timeout=EXIT_TIMEOUT)
+    assert code == 0, f"minimal_sim exited with {code} after SIGTERM:\n{''.join(output)}"
+
+
+def test_covrl_simulator_passes_every_check(sim_server: tuple[str, str]) -> None:
+    endpoint, sim_id = sim_server
+    results = run_conformance(endpoint, sim_id=sim_id)
+    assert all_passed(results), failures(results)
+    names = {r.name for r in results if not r.skipped}
+    assert {"world_rules", "autoreset", "seeding", "scenarios", "stream", "error_too_large"} <= names
+
+
+def test_minimal_sim_passes_every_check(minimal_sim: tuple[str, str]) -> None:
+    endpoint, sim_id = minimal_sim
+    results = run_conformance(endpoint, sim_id=sim_id)
+    assert all_passed(results), failures(results)
+    skipped = {r.name for r in results if r.skipped}
+    assert skipped == {"stream"}, f"only the stream check may be skipped (not listed), skipped: {skipped}"
+
+
+def test_suite_accepts_an_open_zenoh_session(minimal_sim: tuple[str, str]) -> None:
+    endpoint, sim_id = minimal_sim
+    zsession = open_zenoh(connect=[endpoint])
+    try:
+        results = run_conformance(zsession, sim_id=sim_id)  # discovers, checks, leaves the session open
+        assert not zsession.is_closed()
+    finally:
+        zsession.close()
+    assert all_passed(results), failures(results)
+
+
+def test_conformance_command_exits_0_and_lists_the_checks(minimal_sim: tuple[str, str]) -> None:
+    endpoint, sim_id = minimal_sim
+    done = run_command("conformance", "--connect", endpoint, "--sim", sim_id)
+    assert done.returncode == 0, done.stdout + done.stderr
+    lines = done.stdout.splitlines()
+    assert lines[0].startswith(f"PASS discovery: token covrl/alive/sim/{sim_id} present")
+    assert any(line.startswith("PASS error_invalid_action: ") for line in lines)
+    assert any(line.startswith("SKIP stream: ") for line in lines)
+    assert not any(line.startswith("FAIL") for line in lines)
+    assert lines[-1].endswith(" passed, 0 failed, 1 skipped"), lines[-1]
+
+
+def test_conformance_command_reports_a_missing_simulator(minimal_sim: tuple[str, str]) -> None:
+    endpoint, _ = minimal_sim
+    done = run_command("conformance", "--connect", endpoint, "--sim", "nobody-here", "--timeout", "1", "--json")
+    assert done.returncode == 1, done.stdout + done.stderr
+    results = {r["name"]: r for r in json.loads(done.stdout)}
+    assert results["discovery"]["status"] == "FAIL"
+    assert "covrl/alive/sim/nobody-here" in results["discovery"]["reason"]
+    assert results["hello"]["status"] == "FAIL"
+
+
+def test_conformance_command_rejects_a_malformed_endpoint() -> None:
+    done = run_command("conformance", "--connect", "tcp/127.0.0.1", "--timeout", "1")
+    assert done.returncode == 2
+    assert "tcp/127.0.0.1" in done.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# Servers that break the protocol
+# ---------------------------------------------------------------------------------------------
+
+
+class BrokenSimulator:
+    """A tiny simulator that gets the protocol wrong on purpose.
+
+    ``hello`` answers well (so the suite runs every check), but accepts any version; ``step``
+    is never answered; every other operation, known or not, answers an empty ok map.
+    """
+
+    def __init__(self, zsession: zenoh.Session, sim_id: str) -> None:
+        self.sim_id = sim_id
+        self.queryable = zsession.declare_queryable(rpc_queryable(sim_id), self.on_query)
+        self.token = zsession.liveliness().declare_token(sim_token(sim_id))
+
+    def on_query(self, query: zenoh.Query) -> None:
+        """Answer (or not) one query, wrongly."""
+        op = str(query.key_expr).rsplit("/", 1)[-1]
+        if op == "step":
+            return  # dropping the query: the client sees no reply
+        reply: dict[str, Any] = {}
+        if op == "hello":
+            reply = {
+                "protocol": PROTOCOL_VERSION,
+                "simulator": {"id": self.sim_id, "name": "broken", "version": "0"},
+                "capabilities": ["autoreset"],
+                "limits": {"max_request_bytes": 1 << 20, "max_sessions": 4, "max_envs_per_session": 8},
+                "presets": {"observation": ["paper"], "reward": ["paper"]},
+            }
+        query.reply(query.key_expr, encode(reply))
+
+
+def test_suite_fails_against_a_broken_server() -> None:
+    endpoint, sim_id = f"tcp/127.0.0.1:{free_port()}", unique_id("broken")
+    server_session = open_zenoh(listen=[endpoint])
+    try:
+        BrokenSimulator(server_session, sim_id)
+        results = run_conformance(endpoint, sim_id=sim_id, timeout=1.0)
+    finally:
+        server_session.close()
+    by_name = {r.name: r for r in results}
+    assert not all_passed(results)
+    assert by_name["discovery"].passed and by_name["hello"].passed
+    assert not by_name["version_mismatch"].passed
+    assert "expected error version_mismatch" in by_name["version_mismatch"].reason
+    assert not by_name["error_unknown_op"].passed
+    assert not by_name["create"].passed and "'session'" in by_name["create"].reason
+    assert not by_name["error_bad_request_msgpack"].passed
+    assert by_name["alive_after_errors"].passed  # it does answer hello
+    text = format_results(results)
+    assert "FAIL version_mismatch: " in text and " failed, " in text
+
+
+def test_suite_reports_a_silent_operation() -> None:
+    endpoint, sim_id = f"tcp/127.0.0.1:{free_port()}", unique_id("broken")
+    server_session = open_zenoh(listen=[endpoint])
+    try:
+        BrokenSimulator(server_session, sim_id)
+        zsession = open_zenoh(connect=[endpoint])
+        try:
+            suite = ConformanceSuite(zsession, sim_id, timeout=0.5)
+            suite.check_discovery()  # waits until the broken simulator is visible
+            assert suite.rpc.call("hello", {}).ok
+            with pytest.raises(CheckFailed, match="no reply to 'step' within 0.5 s"):
+                suite.rpc.call("step", {"client": "x"})
+        finally:
+            zsession.close()
+    finally:
+        server_session.close()
+
+
+def load_minimal_sim_module() -> Any:
+    """Import ``examples/minimal_sim/minimal_sim.py`` as a module (it is a script, not a package)."""
+    spec = importlib.util.spec_from_file_location("minimal_sim_under_test", MINIMAL_SIM)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while it executes
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        del sys.modules[spec.name]
+    return module
+
+
+def test_suite_names_exactly_the_broken_rule() -> None:
+    """The example simulator with seeding broken (reset seeds ignored, fresh entropy each session)
+    fails the seeding checks and nothing else."""
+    minimal = load_minimal_sim_module()
+
+    class UnseededSession(minimal.Session):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            self.rng = minimal.np.random.default_rng()  # ignores the seed setting
+
+        def reset(self, seed: int | None, index: list[int] | None) -> dict:
+            return super().reset(None, index)  # ignores reset seeds
+
+    endpoint, sim_id = f"tcp/127.0.0.1:{free_port()}", unique_id("unseeded")
+    server_session = zenoh.open(minimal.zenoh_config([endpoint], []))
+    original = minimal.Session
+    minimal.Session = UnseededSession  # MinimalSimulator.create looks the class up at call time
+    try:
+        minimal.MinimalSimulator(server_session, sim_id)
+        results = run_conformance(endpoint, sim_id=sim_id)
+    finally:
+        minimal.Session = original
+        server_session.close()
+    failed = {r.name for r in results if not r.passed}
+    assert failed == {"seeding", "rejected_step_changes_nothing"}, format_results(results)
+    reason = next(r.reason for r in results if r.name == "seeding")
+    assert "same seed 12345" in reason
