@@ -13,7 +13,7 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import pytest
@@ -27,7 +27,7 @@ POLL_TIMEOUT = 20.0  # seconds to wait for something asynchronous (liveliness, m
 
 
 @pytest.fixture
-def client(sim_server: tuple[str, str]) -> RawClient:
+def client(sim_server: tuple[str, str]) -> Iterator[RawClient]:
     """A client that declared its token and completed hello with the default simulator."""
     endpoint, sim_id = sim_server
     with RawClient(endpoint, sim_id) as raw_client:
