@@ -213,12 +213,12 @@ class CoverageWorld:
         reward = self._reward(gained, collided, completed)
         self.steps += 1
         self.episode_return += reward
-        self.collided = collided
+        self.collided[:] = collided
         self.total_steps += n
         terminated = collided | completed
         truncated = ~terminated & (self.steps >= self.settings.max_steps)
-        self.last_reward = reward
-        self.last_done = terminated | truncated
+        self.last_reward[:] = reward  # copies: resets below must not touch the reply's arrays
+        self.last_done[:] = terminated | truncated
 
         reply = {
             "obs": self._observation.build(self, self._env_index),

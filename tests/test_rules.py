@@ -230,3 +230,12 @@ def test_pymunk_rays_and_sweeps_agree_with_the_layout_everywhere():
                 assert physics.sense().tolist() == [truth(x + dx, y + dy) for dx, dy in RAY_DIRECTIONS]
                 for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
                     assert physics.move_blocked(x, y, dx, dy) == bool(truth(x + dx, y + dy))
+
+
+def test_autoreset_keeps_the_ending_steps_reward_and_the_return():
+    world = make_world(start=(4, 4), obstacles=[(5, 4)], num_envs=2)
+    out = world.step(np.array([EAST, WEST]))
+    assert out["reward"][0] == pytest.approx(-10.1)
+    assert out["final"]["info"]["return"][0] == pytest.approx(-10.1)
+    assert out["info"]["collided"][0] == False  # noqa: E712 - the new episode's first state
+    assert out["final"]["info"]["collided"].tolist() == [True]
