@@ -31,8 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
-            # Only tolerate the command module itself being absent, never a broken import inside it.
-            if exc.name != name:
+            # Tolerate only the command module (or its package) being absent, never a broken
+            # import inside it.
+            if exc.name not in (name, name.partition(".")[0]):
                 raise
             continue
         module.register(subparsers)
