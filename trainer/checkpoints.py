@@ -1,0 +1,106 @@
+"""Save and load models together with the settings they were trained with.
+
+A checkpoint is an ordinary SB3 zip with one more entry, ``covrl_settings.json``: the
+algorithm, the environment settings (``RemoteCoverageEnv`` / ``RemoteVecEnv`` keyword
+arguments), the hyperparameters and the step counts. SB3 ignores that entry when loading, and
+:func:`load_policy` reads it, so a checkpoint rebuilds its environment with no extra flags::
+
+    model, settings = load_policy("runs/ppo-0obs-20250101-120000/model.zip")
+    env = RemoteCoverageEnv(connect="tcp/127.0.0.1:7447", **settings["env"])
+
+Writes are atomic: the zip is written to a temporary file beside the target, then renamed
+over it with ``os.replace``, so a crash never leaves a half-written checkpoint.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from trainer.hyperparams import algorithm_class
+
+SETTINGS_ENTRY = "covrl_settings.json"
+
+
+def write_atomic(path: str | Path, data: bytes) -> Path:
+    """
+    Write ``data`` to ``path`` atomically (temporary file in the same directory, fsync, rename).
+
+    :return: the path written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def save_checkpoint(model: BaseAlgorithm, path: str | Path, settings: dict[str, Any]) -> Path:
+    """
+    Save ``model`` and its training ``settings`` into one zip, atomically.
+
+    :param model: the SB3 model.
+    :param path: the target ``.zip`` path; parent directories are created.
+    :param settings: JSON-serialisable settings; ``num_timesteps`` is added from the model.
+    :return: the path written.
+    """
+    buffer = io.BytesIO()
+    model.save(buffer)
+    stored = dict(settings, num_timesteps=int(model.num_timesteps))
+    with zipfile.ZipFile(buffer, mode="a") as archive:
+        archive.writestr(SETTINGS_ENTRY, json.dumps(stored, indent=2, sort_keys=True))
+    return write_atomic(path, buffer.getvalue())
+
+
+def read_settings(path: str | Path) -> dict[str, Any]:
+    """
+    Read the settings stored in a checkpoint without loading the model.
+
+    :param path: a zip written by :func:`save_checkpoint`.
+    :return: the settings dict (``algo``, ``env``, ``hyperparams``, ``num_timesteps``, ...).
+    :raises ValueError: when the file is not a covrl checkpoint.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return json.loads(archive.read(SETTINGS_ENTRY))
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path} is not a readable checkpoint zip: {exc}") from exc
+    except KeyError as exc:
+        raise ValueError(f"{path} is an SB3 zip without covrl settings (no {SETTINGS_ENTRY} inside)") from exc
+
+
+def load_policy(path: str | Path, env: Any = None, device: str = "auto") -> tuple[BaseAlgorithm, dict[str, Any]]:
+    """
+    Load a checkpoint written by :func:`save_checkpoint`.
+
+    :param path: the checkpoint zip.
+    :param env: optional environment to attach (needed only to continue training).
+    :param device: torch device for the policy.
+    :return: ``(model, settings)``; ``settings["env"]`` are the keyword arguments that rebuild
+        the environment the model was trained on, ``settings["algo"]`` the algorithm name.
+    """
+    settings = read_settings(path)
+    model = algorithm_class(settings["algo"]).load(path, env=env, device=device)
+    return model, settings
+
+
+def run_dir_of(checkpoint: str | Path) -> Path:
+    """
+    :param checkpoint: ``<run>/checkpoints/<name>.zip`` or ``<run>/model.zip``.
+    :return: the run directory the checkpoint belongs to.
+    """
+    parent = Path(checkpoint).parent
+    return parent.parent if parent.name == "checkpoints" else parent

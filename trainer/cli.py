@@ -1,0 +1,109 @@
+"""``covrl train``: the command line of :func:`trainer.train.run_training`.
+
+Errors a user can act on (no simulator, protocol version mismatch, simulator lost mid-run,
+invalid arguments) are printed as one line without a traceback, with exit code 2; Ctrl-C
+saves a checkpoint, prints the resume command and exits with 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text.replace("_", ""))
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """
+    Add the ``train`` subcommand to the ``covrl`` command.
+
+    :param subparsers: the ``covrl`` command's subparsers.
+    """
+    parser = subparsers.add_parser(
+        "train",
+        help="train PPO or A2C on a coverage simulator",
+        description="Train PPO or A2C on the coverage task with the paper's settings (override with "
+        "--config/--set). Without --connect a local simulator process is started and stopped.",
+    )
+    parser.add_argument("--algo", choices=["ppo", "a2c"], help="algorithm (required unless --resume)")
+    parser.add_argument("--obstacles", type=_non_negative_int, metavar="K", help="obstacles per layout (default 0)")
+    parser.add_argument("--steps", type=_positive_int, metavar="N",
+                        help="total environment steps (default: 500000 without obstacles, 40000000 with)")
+    parser.add_argument("--n-envs", type=_positive_int, metavar="N", help="environments stepped together (default 1)")
+    parser.add_argument("--connect", metavar="ENDPOINT",
+                        help="Zenoh endpoint of a running simulator, e.g. tcp/127.0.0.1:7447 (default: start one)")
+    parser.add_argument("--sim", metavar="ID", help="id of the simulator to use (default: the first one found)")
+    parser.add_argument("--seed", type=int, metavar="S", help="seed of the model and the layouts (default: random)")
+    parser.add_argument("--out", metavar="DIR", help="run directory (default runs/<algo>-<K>obs-<timestamp>)")
+    parser.add_argument("--resume", metavar="CHECKPOINT", help="continue a run from one of its checkpoints")
+    parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="torch device (default auto)")
+    parser.add_argument("--config", metavar="FILE", help="YAML file of hyperparameter overrides")
+    parser.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                        help="hyperparameter override, e.g. --set n_steps=256 ent_coef=0.01")
+    parser.add_argument("--save-every", type=_positive_int, metavar="N",
+                        help="steps between periodic checkpoints (default: a twentieth of --steps)")
+    parser.add_argument("--observation", metavar="NAME", help="observation preset of the simulator (default paper)")
+    parser.set_defaults(func=main)  # fmt: skip
+
+
+def main(args: argparse.Namespace) -> int:
+    """
+    Run ``covrl train`` with parsed arguments.
+
+    :param args: the namespace built by the parser of :func:`register`.
+    :return: the exit code: 0 done, 2 an error the user can act on, 130 interrupted.
+    """
+    # Imported here so that `covrl --help` and the simulator commands do not load torch.
+    from protocol.errors import ProtocolError
+    from trainer.hyperparams import HyperparamError
+    from trainer.local_sim import SimulatorStartError
+    from trainer.train import TrainingStopped, UsageError, run_training
+
+    try:
+        run_training(
+            algo=args.algo,
+            obstacles=args.obstacles,
+            steps=args.steps,
+            n_envs=args.n_envs,
+            connect=args.connect,
+            sim_id=args.sim,
+            seed=args.seed,
+            out=args.out,
+            resume=args.resume,
+            device=args.device,
+            config=args.config,
+            overrides=args.overrides,
+            save_every=args.save_every,
+            observation=args.observation,
+        )
+    except TrainingStopped as exc:
+        print(f"covrl train: {'' if exc.reason == 'interrupted' else 'error: '}{exc}", file=sys.stderr)
+        return 130 if exc.reason == "interrupted" else 2
+    except ProtocolError as exc:  # unreachable, version_mismatch, invalid_settings, ...
+        print(f"covrl train: error: {exc.message}", file=sys.stderr)
+        return 2
+    except (UsageError, HyperparamError, SimulatorStartError, ValueError) as exc:
+        print(f"covrl train: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("covrl train: interrupted before training started; nothing to save", file=sys.stderr)
+        return 130
+    return 0

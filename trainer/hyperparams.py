@@ -1,0 +1,209 @@
+"""The paper's hyperparameters (Tables 1 and 2) and how a user overrides them.
+
+Precedence: the paper's defaults, then a YAML file (``--config FILE``, a flat mapping of
+SB3 constructor arguments), then ``--set key=value`` flags. Every key is checked against the
+algorithm's constructor, so a typo is an error naming the key, not a silent default.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import inspect
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+# MLP with two hidden layers of 64 for both the actor and the critic (separate networks).
+PAPER_POLICY_KWARGS: dict[str, Any] = {"net_arch": {"pi": [64, 64], "vf": [64, 64]}}
+
+PAPER_HYPERPARAMS: dict[str, dict[str, Any]] = {
+    # Table 2 of the paper.
+    "ppo": {
+        "learning_rate": 3e-4,
+        "n_steps": 2048,
+        "batch_size": 64,
+        "n_epochs": 10,
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "clip_range": 0.2,
+        "normalize_advantage": False,
+        "ent_coef": 0.001,
+        "vf_coef": 0.05,  # as printed in the paper (SB3's default is 0.5)
+        "max_grad_norm": 0.5,
+        "policy_kwargs": PAPER_POLICY_KWARGS,
+    },
+    # Table 1 of the paper.
+    "a2c": {
+        "learning_rate": 7e-4,
+        "n_steps": 5,
+        "gamma": 0.99,
+        "gae_lambda": 1.0,
+        "ent_coef": 0.001,
+        "vf_coef": 0.5,
+        "max_grad_norm": 0.5,
+        "policy_kwargs": PAPER_POLICY_KWARGS,
+    },
+}
+
+# Constructor arguments the trainer sets itself; they are not hyperparameters.
+_RESERVED = {"self", "policy", "env", "tensorboard_log", "verbose", "seed", "device", "_init_setup_model"}
+
+
+class HyperparamError(ValueError):
+    """A hyperparameter override names an unknown key or has a value of the wrong type."""
+
+
+def algorithm_class(algo: str) -> type:
+    """
+    :param algo: ``"ppo"`` or ``"a2c"``.
+    :return: the Stable-Baselines3 class of that algorithm.
+    :raises HyperparamError: for any other name.
+    """
+    from stable_baselines3 import A2C, PPO
+
+    classes = {"ppo": PPO, "a2c": A2C}
+    if algo not in classes:
+        raise HyperparamError(f"unknown algorithm {algo!r}: choose one of {', '.join(classes)}")
+    return classes[algo]
+
+
+def default_hyperparams(algo: str) -> dict[str, Any]:
+    """
+    :param algo: ``"ppo"`` or ``"a2c"``.
+    :return: a fresh copy of the paper's hyperparameters for ``algo``.
+    """
+    algorithm_class(algo)  # validates the name
+    return copy.deepcopy(PAPER_HYPERPARAMS[algo])
+
+
+def allowed_keys(algo: str) -> list[str]:
+    """
+    :param algo: ``"ppo"`` or ``"a2c"``.
+    :return: the constructor arguments of the SB3 class that a user may override.
+    """
+    parameters = inspect.signature(algorithm_class(algo).__init__).parameters
+    return sorted(name for name in parameters if name not in _RESERVED)
+
+
+def parse_value(text: str) -> Any:
+    """
+    Parse the value of a ``--set key=value`` flag.
+
+    Numbers are tried first (so ``3e-4`` is a float, which plain YAML 1.1 would keep as a
+    string), then YAML (``true``, ``null``, ``[64, 64]``, ``{net_arch: [32, 32]}``).
+
+    :param text: the text after ``=``.
+    :return: the parsed value.
+    """
+    for number in (int, float):
+        try:
+            return number(text)
+        except ValueError:
+            pass
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def parse_overrides(pairs: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """
+    :param pairs: ``key=value`` strings, as given to ``--set``.
+    :return: the overrides as a dict.
+    :raises HyperparamError: when an item has no ``=`` or an empty key.
+    """
+    overrides: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise HyperparamError(f"--set expects key=value, got {pair!r}")
+        overrides[key.strip()] = parse_value(value.strip())
+    return overrides
+
+
+def load_config(path: str | Path) -> dict[str, Any]:
+    """
+    Read a YAML file of hyperparameters, a flat mapping such as ``{n_steps: 256, ent_coef: 0.01}``.
+
+    :param path: the YAML file.
+    :return: its mapping (empty for an empty file).
+    :raises HyperparamError: when the file is missing, is not YAML, or is not a mapping.
+    """
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except OSError as exc:
+        raise HyperparamError(f"cannot read config file {path}: {exc.strerror}") from exc
+    except yaml.YAMLError as exc:
+        raise HyperparamError(f"config file {path} is not valid YAML: {exc}") from exc
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise HyperparamError(f"config file {path} must hold a mapping of hyperparameters, not {type(data).__name__}")
+    return data
+
+
+def validate_hyperparams(algo: str, params: dict[str, Any]) -> dict[str, Any]:
+    """
+    Check every key against the algorithm's constructor and coerce numbers to the type of the
+    paper's default (``n_steps=64.0`` becomes ``64``; ``learning_rate=1`` becomes ``1.0``).
+
+    :param algo: ``"ppo"`` or ``"a2c"``.
+    :param params: the hyperparameters to check.
+    :return: the checked hyperparameters.
+    :raises HyperparamError: naming the first unknown key or badly typed value.
+    """
+    known = allowed_keys(algo)
+    defaults = PAPER_HYPERPARAMS[algo]
+    checked: dict[str, Any] = {}
+    for key, value in params.items():
+        if key not in known:
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else f"; known keys: {', '.join(known)}"
+            raise HyperparamError(f"unknown hyperparameter {key!r} for {algo}{hint}")
+        checked[key] = _coerce(algo, key, value, defaults.get(key))
+    return checked
+
+
+def resolve_hyperparams(
+    algo: str,
+    config_file: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+) -> dict[str, Any]:
+    """
+    Build the hyperparameters of a run: paper defaults, then ``config_file``, then ``overrides``.
+
+    :param algo: ``"ppo"`` or ``"a2c"``.
+    :param config_file: optional YAML file (``--config``).
+    :param overrides: ``key=value`` strings (``--set``).
+    :return: keyword arguments for the SB3 constructor.
+    :raises HyperparamError: for unknown keys, bad values or an unreadable file.
+    """
+    params = default_hyperparams(algo)
+    if config_file is not None:
+        params.update(validate_hyperparams(algo, load_config(config_file)))
+    params.update(validate_hyperparams(algo, parse_overrides(overrides)))
+    return params
+
+
+def _coerce(algo: str, key: str, value: Any, default: Any) -> Any:
+    if default is None:
+        return value  # not one of the paper's keys: SB3 checks it
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+    elif isinstance(default, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+    elif isinstance(default, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif isinstance(default, dict):
+        if isinstance(value, dict):
+            return value
+    else:
+        return value
+    raise HyperparamError(f"hyperparameter {key!r} for {algo} must be a {type(default).__name__}, got {value!r}")

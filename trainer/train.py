@@ -1,0 +1,327 @@
+"""The training job behind ``covrl train``: PPO or A2C on remote coverage simulators.
+
+Read top to bottom, :func:`run_training`:
+
+1. settles the run's settings (fresh: the paper's defaults plus overrides; resumed: the
+   settings stored in the checkpoint) and its directory ``runs/<algo>-<k>obs-<timestamp>/``;
+2. starts a :class:`~trainer.local_sim.LocalSimulator` unless ``connect`` names one;
+3. opens a :class:`~trainer.vec_env.RemoteVecEnv` and builds (or loads) the SB3 model;
+4. learns, with checkpoints at the paper's milestones, every ``save_every`` steps and at the
+   end; on Ctrl-C or a lost or failing simulator it saves a checkpoint and raises
+   :class:`TrainingStopped` carrying the exact command that resumes the run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shlex
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.logger import configure
+
+from protocol.client import SimClient
+from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost
+from protocol.version import PROTOCOL_VERSION
+from trainer.callbacks import (
+    CheckpointCallback,
+    CoverageStatsCallback,
+    ProgressCallback,
+    paper_milestones,
+    step_checkpoint_name,
+)
+from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint, write_atomic
+from trainer.hyperparams import algorithm_class, resolve_hyperparams
+from trainer.local_sim import LocalSimulator
+from trainer.remote_env import env_settings
+from trainer.vec_env import RemoteVecEnv
+
+
+class UsageError(ValueError):
+    """The arguments of a training run are invalid or contradict the checkpoint being resumed."""
+
+
+class TrainingStopped(Exception):
+    """
+    Training stopped before the requested number of steps; a checkpoint was saved first.
+
+    :param reason: ``"interrupted"`` (Ctrl-C), ``"lost"`` (the simulator died or stopped answering)
+        or ``"error"`` (the simulator refused a request).
+    :param message: one line for the user, ending with the resume command.
+    :param checkpoint: the checkpoint saved.
+    :param resume_command: the exact ``covrl train`` command that continues the run.
+    """
+
+    def __init__(self, reason: str, message: str, checkpoint: Path, resume_command: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+        self.checkpoint = checkpoint
+        self.resume_command = resume_command
+
+
+@dataclass
+class TrainResult:
+    """What a finished training run produced and how well its last episodes went."""
+
+    run_dir: Path
+    model_path: Path
+    checkpoints: list[Path] = field(default_factory=list)
+    num_timesteps: int = 0
+    wall_time: float = 0.0
+    ep_rew_mean: float = float("nan")
+    ep_len_mean: float = float("nan")
+    success_rate: float = float("nan")
+    coverage_rate: float = float("nan")
+
+
+def default_steps(obstacles: int) -> int:
+    """
+    :return: the paper's training length: 500k steps without obstacles (Exp 1), 40M with (Exp 2).
+    """
+    return 500_000 if obstacles == 0 else 40_000_000
+
+
+def default_save_every(steps: int) -> int:
+    """
+    :return: the default period of checkpoints: a twentieth of the run, at least 10k steps.
+    """
+    return max(10_000, steps // 20)
+
+
+def default_run_dir(algo: str, obstacles: int, base: str | Path = "runs") -> Path:
+    """
+    :return: a new directory name ``<base>/<algo>-<obstacles>obs-<YYYYmmdd-HHMMSS>`` (suffixed
+        ``-2``, ``-3``, ... if that name is taken).
+    """
+    stem = Path(base) / f"{algo}-{obstacles}obs-{time.strftime('%Y%m%d-%H%M%S')}"
+    path, n = stem, 1
+    while path.exists():
+        n += 1
+        path = stem.with_name(f"{stem.name}-{n}")
+    return path
+
+
+def resume_command(
+    checkpoint: Path,
+    steps: int,
+    n_envs: int,
+    connect: str | None,
+    sim_id: str | None,
+    device: str,
+    save_every: int | None,
+) -> str:
+    """
+    :return: the shell command that resumes training from ``checkpoint`` with the same options.
+    """
+    parts = ["covrl", "train", "--resume", str(checkpoint), "--steps", str(steps), "--n-envs", str(n_envs)]
+    if connect is not None:
+        parts += ["--connect", connect]
+    if sim_id is not None:
+        parts += ["--sim", sim_id]
+    if device != "auto":
+        parts += ["--device", device]
+    if save_every is not None:
+        parts += ["--save-every", str(save_every)]
+    return shlex.join(parts)
+
+
+def run_training(
+    algo: str | None = None,
+    obstacles: int | None = None,
+    steps: int | None = None,
+    n_envs: int | None = None,
+    connect: str | None = None,
+    sim_id: str | None = None,
+    seed: int | None = None,
+    out: str | Path | None = None,
+    resume: str | Path | None = None,
+    device: str = "auto",
+    config: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    save_every: int | None = None,
+    observation: str | None = None,
+    milestones: list[int] | None = None,
+    verbose: int = 1,
+) -> TrainResult:
+    """
+    Train PPO or A2C on the coverage task (the paper's setup by default) and save the results.
+
+    :param algo: ``"ppo"`` or ``"a2c"`` (taken from the checkpoint when resuming).
+    :param obstacles: obstacles per random layout (default 0, the paper's Exp 1).
+    :param steps: total environment steps of the run (default: 500k without obstacles, 40M with);
+        when resuming, training continues until the model has this many steps.
+    :param n_envs: environments stepped together (default 1, or the checkpoint's).
+    :param connect: Zenoh endpoint of a running simulator; ``None`` starts a local one.
+    :param sim_id: the simulator to use (``None``: the first one found / a fresh local id).
+    :param seed: seed of the model and of the layouts (``None``: random).
+    :param out: run directory (default ``runs/<algo>-<obstacles>obs-<timestamp>``; the
+        checkpoint's run directory when resuming).
+    :param resume: a checkpoint to continue from; its algorithm, environment and
+        hyperparameters are used and its step count continues.
+    :param device: torch device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
+    :param config: YAML file of hyperparameter overrides.
+    :param overrides: ``key=value`` hyperparameter overrides, applied after ``config``.
+    :param save_every: steps between periodic checkpoints (default: a twentieth of ``steps``).
+    :param observation: observation preset (default ``"paper"``).
+    :param milestones: step counts of the named checkpoints (default: the paper's, see
+        :func:`trainer.callbacks.paper_milestones`).
+    :param verbose: 1 prints SB3's log table and a summary, 0 prints nothing.
+    :return: where things went and the statistics of the last 100 episodes.
+    :raises UsageError: invalid or contradictory arguments.
+    :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved).
+    :raises protocol.errors.SimulatorUnreachable: no simulator at ``connect``.
+    :raises protocol.errors.ProtocolError: e.g. ``version_mismatch`` or ``invalid_settings``.
+    """
+    # 1. Settings of the run.
+    if resume is not None:
+        resume = Path(resume)
+        if not resume.is_file():
+            raise UsageError(f"--resume {resume}: no such checkpoint file")
+        try:
+            stored = read_settings(resume)
+        except ValueError as exc:
+            raise UsageError(f"--resume: {exc}") from None
+        _check_matches(stored, algo=algo, obstacles=obstacles, observation=observation)
+        if config is not None or overrides:
+            raise UsageError("--config/--set cannot change a resumed run: its hyperparameters come from the checkpoint")
+        if out is not None and Path(out).resolve() != run_dir_of(resume).resolve():
+            raise UsageError(f"--out: a resumed run stays in its own directory ({run_dir_of(resume)})")
+        algo, env_kwargs, hyperparams = stored["algo"], stored["env"], stored["hyperparams"]
+        n_envs = n_envs or stored["n_envs"]
+        steps = steps or stored["total_steps"]
+        save_every = save_every or stored.get("save_every")
+        run_dir = run_dir_of(resume)
+    else:
+        if algo is None:
+            raise UsageError("--algo is required (ppo or a2c), unless you --resume a checkpoint")
+        obstacles = 0 if obstacles is None else obstacles
+        env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation=observation or "paper")
+        hyperparams = resolve_hyperparams(algo, config, overrides)
+        n_envs = n_envs or 1
+        steps = steps or default_steps(obstacles)
+        run_dir = Path(out) if out is not None else default_run_dir(algo, obstacles)
+        if (run_dir / "settings.json").exists():
+            raise UsageError(f"--out {run_dir} already holds a run; resume it with --resume or choose another --out")
+    if steps < 1 or n_envs < 1 or (save_every is not None and save_every < 1):
+        raise UsageError("--steps, --n-envs and --save-every must be positive")
+    save_every = save_every or default_save_every(steps)
+    milestones = paper_milestones(env_kwargs["obstacles"]) if milestones is None else milestones
+    settings: dict[str, Any] = {
+        "algo": algo,
+        "env": env_kwargs,
+        "hyperparams": hyperparams,
+        "n_envs": n_envs,
+        "seed": seed,
+        "total_steps": steps,
+        "save_every": save_every,
+        "protocol": PROTOCOL_VERSION,
+    }
+
+    with contextlib.ExitStack() as stack:
+        # 2. The simulator: a local child process unless one was named.
+        endpoint, target = connect, sim_id
+        if connect is None:
+            local = stack.enter_context(LocalSimulator(sim_id=sim_id))
+            endpoint, target = local.endpoint, local.sim_id
+            _say(verbose, f"started local simulator {local.sim_id} on {local.endpoint}")
+        client = SimClient(endpoint, sim_id=target)
+        stack.callback(client.close)
+
+        # 3. Environments and model.
+        env = RemoteVecEnv(n_envs, client=client, **env_kwargs)
+        stack.callback(env.close)
+        settings["simulator"] = client.hello.get("simulator", {})
+        cls = algorithm_class(algo)
+        if resume is not None:
+            model = cls.load(resume, env=env, device=device)
+            if seed is not None:
+                model.set_random_seed(seed)
+        else:
+            model = cls("MlpPolicy", env, seed=seed, device=device, verbose=0, **hyperparams)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        model.set_logger(configure(str(run_dir / "tb"), ["stdout", "tensorboard"] if verbose else ["tensorboard"]))
+        write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
+
+        def save(name: str, path: Path | None = None) -> Path:
+            return save_checkpoint(model, path or run_dir / "checkpoints" / f"{name}.zip", settings)
+
+        # 4. Learn; save whatever happens.
+        stats = CoverageStatsCallback()
+        checkpoints = CheckpointCallback(save, milestones, save_every)
+        progress = ProgressCallback(steps, stats)
+        started, steps_at_start = time.time(), model.num_timesteps
+        _say(verbose, f"training {algo} on {n_envs} env(s), {env_kwargs['obstacles']} obstacles, "
+                      f"from {model.num_timesteps} to {steps} steps; run directory {run_dir}")  # fmt: skip
+        try:
+            if model.num_timesteps < steps:
+                model.learn(
+                    total_timesteps=steps - model.num_timesteps,
+                    callback=[stats, checkpoints, progress],
+                    reset_num_timesteps=False,
+                )
+        except (KeyboardInterrupt, ProtocolError) as exc:
+            progress.on_training_end()
+            saved = save(step_checkpoint_name(model.num_timesteps))
+            command = resume_command(saved, steps, n_envs, connect, sim_id if connect else None, device, save_every)
+            at = f"at {model.num_timesteps} steps"
+            if isinstance(exc, KeyboardInterrupt):
+                reason, what = "interrupted", f"interrupted {at}"
+            elif isinstance(exc, (SimulatorLost, RequestTimeout)):
+                cause = "it stopped or crashed" if isinstance(exc, SimulatorLost) else "it stopped answering"
+                reason, what = "lost", f"lost the simulator {client.sim_id} {at} ({cause})"
+            else:
+                reason, what = "error", f"the simulator {client.sim_id} failed {at}: {exc}"
+            raise TrainingStopped(
+                reason, f"{what}; checkpoint saved to {saved}; resume with: {command}", saved, command
+            ) from None
+        except Exception:
+            progress.on_training_end()
+            print(f"unexpected error; checkpoint saved to {save(step_checkpoint_name(model.num_timesteps))}", flush=True)
+            raise
+
+        final = save(step_checkpoint_name(model.num_timesteps))
+        model_path = save("model", run_dir / "model.zip")
+
+    episodes = list(model.ep_info_buffer or [])
+    result = TrainResult(
+        run_dir=run_dir,
+        model_path=model_path,
+        checkpoints=[*checkpoints.saved, final],
+        num_timesteps=model.num_timesteps,
+        wall_time=time.time() - started,
+        ep_rew_mean=float(np.mean([e["r"] for e in episodes])) if episodes else float("nan"),
+        ep_len_mean=float(np.mean([e["l"] for e in episodes])) if episodes else float("nan"),
+        success_rate=stats.success_rate,
+        coverage_rate=stats.coverage_rate,
+    )
+    rate = (result.num_timesteps - steps_at_start) / max(result.wall_time, 1e-9)
+    _say(verbose, "\n".join([
+        f"done: {result.num_timesteps} steps in {result.wall_time:.1f} s ({rate:.0f} steps/s); last "
+        f"{len(episodes)} episodes: reward {result.ep_rew_mean:.2f}, length {result.ep_len_mean:.1f}, "
+        f"success {result.success_rate:.2f}, coverage {result.coverage_rate:.3f}",
+        f"  model:       {model_path}",
+        f"  checkpoints: {run_dir / 'checkpoints'} ({', '.join(p.name for p in result.checkpoints)})",
+        f"  tensorboard: tensorboard --logdir {run_dir / 'tb'}",
+        f"  settings:    {run_dir / 'settings.json'}",
+    ]))  # fmt: skip
+    return result
+
+
+def _check_matches(stored: dict[str, Any], **given: Any) -> None:
+    """Refuse explicit options that contradict the checkpoint being resumed."""
+    actual = {"algo": stored["algo"], "obstacles": stored["env"]["obstacles"], "observation": stored["env"]["observation"]}
+    for key, value in given.items():
+        if value is not None and value != actual[key]:
+            raise UsageError(
+                f"--{key} {value} does not match the checkpoint being resumed ({actual[key]}); "
+                f"leave --{key} out to continue with the checkpoint's settings"
+            )
+
+
+def _say(verbose: int, text: str) -> None:
+    if verbose:
+        print(text, flush=True)

@@ -1,0 +1,269 @@
+"""N coverage environments in one or more remote simulators, as an SB3 ``VecEnv``.
+
+Each simulator holds one session of its share of the environments, created with
+``autoreset=True``: one ``step_wait`` is one batched ``step`` request per simulator (issued
+concurrently when there are several), and the simulator resets ended environments itself.
+The reply's ``final`` block becomes SB3's ``terminal_observation``, ``TimeLimit.truncated``,
+``episode`` and ``is_success`` infos, so no ``Monitor`` wrapper is needed.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
+
+from protocol.client import RemoteSession, SimClient
+from protocol.errors import ProtocolError
+from trainer.remote_env import env_settings, info_at
+from trainer.spaces import to_gym_space
+
+
+def split_envs(n_envs: int, n_parts: int) -> list[int]:
+    """
+    Split ``n_envs`` environments as evenly as possible over ``n_parts`` simulators.
+
+    :return: the share of each simulator, larger shares first, all at least 1.
+    :raises ValueError: when there are fewer environments than simulators.
+    """
+    if n_parts < 1 or n_envs < n_parts:
+        raise ValueError(f"n_envs ({n_envs}) must be at least the number of simulators ({n_parts})")
+    return [n_envs // n_parts + (1 if i < n_envs % n_parts else 0) for i in range(n_parts)]
+
+
+class RemoteVecEnv(VecEnv):
+    """
+    ``n_envs`` coverage environments stepped by remote simulators in batched requests.
+
+    With ``clients=[c1, c2, ...]`` the environments are split over those simulators (one
+    session on each); otherwise one simulator is used, through ``client`` or a client opened on
+    ``connect`` / ``sim_id``. Environment ``g`` of the whole vector is environment ``g - offset``
+    of its simulator's session.
+
+    :param n_envs: number of environments in total.
+    :param connect: Zenoh endpoint(s) of the simulator, when neither ``client`` nor ``clients`` is given.
+    :param obstacles: obstacles per random layout.
+    :param seed: seed of the layout generators; the session whose first environment is ``g``
+        gets ``seed + g`` (``None``: fresh entropy). ``VecEnv.seed()`` re-seeds at the next reset.
+    :param width: grid width in cells.
+    :param height: grid height in cells.
+    :param scenarios: explicit Scenario maps; environment ``g`` starts with scenario ``g`` (wrapping).
+    :param observation: observation preset name.
+    :param reward: reward preset name.
+    :param max_steps: episode cap; reaching it truncates the episode.
+    :param sim_id: id of the simulator to use with ``connect``.
+    :param client: one open :class:`protocol.client.SimClient` to use (left open by :meth:`close`).
+    :param clients: several open clients, one per simulator, to spread the environments over.
+    :param completable: redraw random layouts until every free cell is coverable.
+    :param initial_coverage: ``"start"`` (the paper) or ``"window"``.
+    """
+
+    def __init__(
+        self,
+        n_envs: int = 1,
+        connect: str | list[str] | None = "tcp/127.0.0.1:7447",
+        obstacles: int = 5,
+        seed: int | None = None,
+        width: int = 9,
+        height: int = 9,
+        scenarios: list[dict[str, Any]] | None = None,
+        observation: str = "paper",
+        reward: str = "paper",
+        max_steps: int = 500,
+        sim_id: str | None = None,
+        client: SimClient | None = None,
+        clients: Sequence[SimClient] | None = None,
+        completable: bool = False,
+        initial_coverage: str = "start",
+    ) -> None:
+        self.settings = env_settings(
+            obstacles, seed, width, height, scenarios, observation, reward, max_steps, completable, initial_coverage
+        )
+        if clients is not None and client is not None:
+            raise ValueError("pass either client or clients, not both")
+        self._owned_clients: list[SimClient] = []
+        if clients is None:
+            if client is None:
+                client = SimClient(connect, sim_id=sim_id)
+                self._owned_clients.append(client)
+            clients = [client]
+        self.clients = list(clients)
+        self.sessions: list[RemoteSession] = []
+        self.offsets: list[int] = []
+        self._pool: ThreadPoolExecutor | None = None
+        try:
+            offset = 0
+            for sim_client, share in zip(self.clients, split_envs(n_envs, len(self.clients))):
+                self.sessions.append(sim_client.create(**self._session_settings(offset), num_envs=share, autoreset=True))
+                self.offsets.append(offset)
+                offset += share
+        except BaseException:
+            self.close()
+            raise
+        if len(self.sessions) > 1:
+            self._pool = ThreadPoolExecutor(max_workers=len(self.sessions), thread_name_prefix="covrl-vecenv")
+
+        self.render_mode = None  # read by VecEnv.__init__ through get_attr
+        first = self.sessions[0]
+        super().__init__(n_envs, to_gym_space(first.observation_space), to_gym_space(first.action_space))
+        self.scenarios: list[dict[str, Any] | None] = [None] * n_envs  # layout of each env's current episode
+        self._actions: np.ndarray | None = None
+        self._t_start = time.time()
+
+    # --- VecEnv API -----------------------------------------------------------------
+
+    def reset(self) -> VecEnvObs:
+        """
+        Reset every environment (one ``reset`` request per simulator).
+
+        Seeds set with :meth:`seed` are used once: the session whose first environment is ``g``
+        is re-seeded with ``seeds[g]``.
+
+        :return: the first observations, shape ``(n_envs, *obs_shape)``.
+        """
+        seeds = [self._seeds[offset] for offset in self.offsets]
+        replies = self._map(lambda session, seed: session.reset(seed=seed), seeds)
+        for offset, reply in zip(self.offsets, replies):
+            info = reply["info"]
+            for k, local in enumerate(np.asarray(reply["index"])):
+                g = offset + int(local)
+                self.scenarios[g] = info["scenario"][k]
+                self.reset_infos[g] = info_at(info, k)
+                self.reset_infos[g]["scenario"] = self.scenarios[g]
+        self._reset_seeds()
+        self._reset_options()
+        return self._concat([reply["obs"] for reply in replies])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        """
+        Remember the actions for :meth:`step_wait`.
+
+        :param actions: one integer action per environment.
+        """
+        self._actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """
+        Step every environment once: one batched ``step`` request per simulator.
+
+        For an environment whose episode ended, the returned observation is the first one of
+        its next episode (the simulator reset it) and its info holds SB3's
+        ``terminal_observation``, ``TimeLimit.truncated``, ``episode`` (``r``, ``l``, ``t``) and
+        ``is_success``, with ``position`` / ``covered`` / ``collided`` / ``coverable`` describing
+        the last state of the ended episode; the new episode's start goes to ``reset_infos``.
+        Every info has ``position``, ``covered``, ``collided`` and ``TimeLimit.truncated``; the
+        layout (``scenario``) is in the infos of ended episodes and in ``reset_infos``.
+
+        :return: observations, rewards, dones, infos.
+        """
+        assert self._actions is not None, "step_async must be called before step_wait"
+        actions = [self._actions[offset : offset + session.num_envs] for offset, session in zip(self.offsets, self.sessions)]
+        replies = self._map(lambda session, acts: session.step(acts), actions)
+        rewards = np.concatenate([np.asarray(reply["reward"], dtype=np.float32) for reply in replies])
+        terminated = np.concatenate([np.asarray(reply["terminated"], dtype=bool) for reply in replies])
+        truncated = np.concatenate([np.asarray(reply["truncated"], dtype=bool) for reply in replies])
+        infos: list[dict[str, Any]] = []
+        for reply in replies:
+            infos.extend(info_at(reply["info"], i) for i in range(len(reply["reward"])))
+        for info in infos:
+            info["TimeLimit.truncated"] = False
+        for offset, reply in zip(self.offsets, replies):
+            if reply.get("final") is not None:
+                self._record_final(offset, reply["final"], infos, terminated, truncated)
+            if reply.get("reset") is not None:
+                self._record_reset(offset, reply["reset"], reply["info"])
+        self._actions = None
+        return self._concat([reply["obs"] for reply in replies]), rewards, terminated | truncated, infos
+
+    def close(self) -> None:
+        """Close the sessions, the clients this object opened, and the request threads."""
+        for session in self.sessions:
+            try:
+                session.close()
+            except ProtocolError:
+                pass  # the simulator is gone or already forgot the session
+        self.sessions = []
+        for sim_client in self._owned_clients:
+            sim_client.close()
+        self._owned_clients = []
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """Return ``attr_name`` of this object once per index: remote environments have no Python attributes."""
+        if not hasattr(self, attr_name):
+            raise AttributeError(f"remote environments have no attribute {attr_name!r}")
+        return [getattr(self, attr_name) for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Remote environments have no Python attributes to set."""
+        raise AttributeError(f"cannot set {attr_name!r}: the environments live in the simulator")
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        """Remote environments have no Python methods to call."""
+        raise AttributeError(f"cannot call {method_name!r}: the environments live in the simulator")
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        """Remote environments are never wrapped by gymnasium wrappers."""
+        return [False for _ in self._get_indices(indices)]
+
+    # --- helpers --------------------------------------------------------------------
+
+    def _session_settings(self, offset: int) -> dict[str, Any]:
+        settings = dict(self.settings)
+        if settings["seed"] is not None:
+            settings["seed"] = settings["seed"] + offset
+        scenarios = settings["scenarios"]
+        if scenarios:
+            start = offset % len(scenarios)
+            settings["scenarios"] = scenarios[start:] + scenarios[:start]
+        return settings
+
+    def _map(self, request: Callable[[RemoteSession, Any], dict], args: list[Any]) -> list[dict]:
+        """Run ``request(session, arg)`` for every session, concurrently when there are several."""
+        if self._pool is None:
+            return [request(session, arg) for session, arg in zip(self.sessions, args)]
+        return list(self._pool.map(request, self.sessions, args))
+
+    def _concat(self, parts: list[np.ndarray]) -> np.ndarray:
+        dtype = self.observation_space.dtype
+        if len(parts) == 1:
+            return np.array(parts[0], dtype=dtype)
+        return np.concatenate([np.asarray(part, dtype=dtype) for part in parts])
+
+    def _record_final(
+        self,
+        offset: int,
+        final: dict[str, Any],
+        infos: list[dict[str, Any]],
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
+        obs = np.asarray(final["obs"], dtype=self.observation_space.dtype)
+        elapsed = round(time.time() - self._t_start, 6)
+        for k, local in enumerate(np.asarray(final["index"])):
+            g = offset + int(local)
+            ended = info_at(final["info"], k)
+            info = infos[g]
+            info.pop("action_mask", None)  # the step's mask is for the new episode's first state
+            info.update(
+                position=ended["position"], covered=ended["covered"], collided=ended["collided"], coverable=ended["coverable"]
+            )
+            info["scenario"] = self.scenarios[g]  # the layout of the episode that ended
+            info["terminal_observation"] = obs[k].copy()
+            info["TimeLimit.truncated"] = bool(truncated[g] and not terminated[g])
+            info["is_success"] = ended["success"]
+            info["episode"] = {"r": ended["return"], "l": ended["length"], "t": elapsed}
+
+    def _record_reset(self, offset: int, reset: dict[str, Any], step_info: dict[str, Any]) -> None:
+        for k, local in enumerate(np.asarray(reset["index"])):
+            g = offset + int(local)
+            self.scenarios[g] = reset["scenario"][k]
+            start = info_at(step_info, int(local))
+            start["scenario"] = self.scenarios[g]
+            self.reset_infos[g] = start
