@@ -10,8 +10,8 @@ covrl's trainers can use, and it passes ``covrl conformance``. Read it top to bo
 3. sessions: settings, ``reset`` and ``step`` with autoreset (sections 4.2 to 4.4)
 4. the server: the Zenoh queryable, liveliness tokens, the operations (sections 2, 4 and 8)
 
-The rules are plain Python on a grid (no physics engine). The stream of section 6 is optional
-and left out, so the ``stream`` capability is not announced.
+The rules are plain Python on a grid (no physics engine). The optional stream of section 6
+and the ``action_mask`` infos are left out, so those capabilities are not announced.
 
 Run it, then check it::
 
@@ -52,6 +52,12 @@ RAYS = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)]
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 CLOSED_MEMORY_SECONDS = 3600.0  # section 4.5: remember closed session ids for an hour
+LOAD_WINDOW_SECONDS = 10.0  # status reports steps_per_second over this window
+
+
+def is_int(value: Any) -> bool:
+    """Whether ``value`` is a MessagePack integer (Python's bool is an int: exclude it)."""
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -90,13 +96,15 @@ def array_from_wire(value: dict) -> np.ndarray:
     dtype, shape, data = value["dtype"], value["shape"], value["data"]
     if dtype not in ARRAY_DTYPES:
         raise ProtocolError("bad_request", f"Array dtype {dtype!r} is not one of {sorted(ARRAY_DTYPES)}")
-    if not isinstance(shape, list) or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape):
-        raise ProtocolError("bad_request", f"Array shape must be a list of non-negative ints, got {shape!r}")
+    if not isinstance(shape, list) or not all(is_int(n) and n >= 0 for n in shape):
+        raise ProtocolError("bad_request", f"Array shape must be a list of ints >= 0, got {shape!r}")
     if not isinstance(data, bytes):
         raise ProtocolError("bad_request", "Array data must be MessagePack bin")
     expected = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
     if len(data) != expected:
-        raise ProtocolError("bad_request", f"Array data is {len(data)} bytes, shape {shape} of {dtype} needs {expected}")
+        raise ProtocolError(
+            "bad_request", f"Array data is {len(data)} bytes, shape {shape} of {dtype} needs {expected}"
+        )
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
@@ -132,25 +140,26 @@ def encode(value: Any) -> bytes:
 def decode_request(payload: bytes, max_request_bytes: int) -> dict:
     """Decode a request payload: ``too_large``, then ``bad_request`` unless it is a map."""
     if len(payload) > max_request_bytes:
-        raise ProtocolError("too_large", f"request is {len(payload)} bytes, this simulator accepts at most {max_request_bytes}")
+        raise ProtocolError(
+            "too_large", f"request is {len(payload)} bytes, this simulator accepts at most {max_request_bytes}"
+        )
     try:
         request = msgpack.unpackb(payload, raw=False)
     except Exception as exc:  # msgpack raises several exception types on bad input
-        raise ProtocolError("bad_request", f"payload is not one MessagePack value ({type(exc).__name__}: {exc}); send a MessagePack map") from None
+        raise ProtocolError(
+            "bad_request", f"payload is not one MessagePack value ({type(exc).__name__}); send a map"
+        ) from None
     if not isinstance(request, dict):
         raise ProtocolError("bad_request", f"request must be a MessagePack map, got {type(request).__name__}")
     return from_wire(request)
 
 
-def require(request: dict, key: str, kind: type | tuple[type, ...], allow_none: bool = False) -> Any:
+def require(request: dict, key: str, kind: type | tuple[type, ...]) -> Any:
     """Return ``request[key]``, raising ``bad_request`` when it is missing or of the wrong type."""
     if key not in request:
         raise ProtocolError("bad_request", f"request is missing the field {key!r}")
     value = request[key]
-    if value is None and allow_none:
-        return None
-    wrong_bool = isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,))
-    if not isinstance(value, kind) or wrong_bool:
+    if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
         raise ProtocolError("bad_request", f"field {key!r} has the wrong type {type(value).__name__}")
     return value
 
@@ -159,7 +168,7 @@ def require_id(request: dict, key: str) -> str:
     """Return the id in ``request[key]``; ids are 1 to 64 characters of ``[A-Za-z0-9_.-]``."""
     value = require(request, key, str)
     if not ID_PATTERN.match(value):
-        raise ProtocolError("bad_request", f"{key} {value!r} is not an id (1 to 64 characters of [A-Za-z0-9_.-])")
+        raise ProtocolError("bad_request", f"{key} {value!r} is not an id (1 to 64 of [A-Za-z0-9_.-])")
     return value
 
 
@@ -204,7 +213,7 @@ def coverable_cells(layout: Layout) -> set[tuple[int, int]]:
     """Free cells whose 3x3 window holds a cell reachable from the start with the 4 moves."""
     reachable = {layout.start}
     frontier = [layout.start]
-    while frontier:  # breadth-first flood fill through free cells
+    while frontier:  # flood fill through free cells
         x, y = frontier.pop()
         for dx, dy in MOVES:
             cell = (x + dx, y + dy)
@@ -214,7 +223,9 @@ def coverable_cells(layout: Layout) -> set[tuple[int, int]]:
     return {cell for r in reachable for cell in window(*r) if layout.free(*cell)}
 
 
-def random_layout(rng: np.random.Generator, width: int, height: int, obstacles: int, completable: bool) -> Layout:
+def random_layout(
+    rng: np.random.Generator, width: int, height: int, obstacles: int, completable: bool
+) -> Layout:
     """Draw a layout with the paper's rule: a uniform start, then obstacles one by one.
 
     Obstacles are drawn uniformly among the free cells other than the start, never repeating.
@@ -229,21 +240,23 @@ def random_layout(rng: np.random.Generator, width: int, height: int, obstacles: 
         layout = Layout(width, height, start, frozenset(candidates[int(i)] for i in picks))
         if not any(layout.free(start[0] + dx, start[1] + dy) for dx, dy in MOVES):
             continue
-        if completable:
-            free_count = width * height - obstacles
-            if len(coverable_cells(layout)) != free_count:
-                continue
+        if completable and len(coverable_cells(layout)) != width * height - obstacles:
+            continue
         return layout
-    raise ProtocolError("internal", f"no acceptable layout found for {width}x{height} with {obstacles} obstacles; use fewer obstacles")
+    raise ProtocolError(
+        "internal", f"no acceptable {width}x{height} layout with {obstacles} obstacles; use fewer obstacles"
+    )
 
 
 def parse_scenario(scenario: Any, width: int, height: int) -> Layout:
     """Check a Scenario map against the session's grid; raise ``invalid_settings`` if malformed."""
 
     def cell(value: Any, what: str) -> tuple[int, int]:
-        ok = isinstance(value, list) and len(value) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        ok = isinstance(value, list) and len(value) == 2 and all(is_int(v) for v in value)
         if not ok or not (0 <= value[0] < width and 0 <= value[1] < height):
-            raise ProtocolError("invalid_settings", f"scenario {what} {value!r} is not a cell [x, y] of the {width}x{height} grid")
+            raise ProtocolError(
+                "invalid_settings", f"scenario {what} {value!r} is not a cell [x, y] of the {width}x{height} grid"
+            )
         return (value[0], value[1])
 
     if not isinstance(scenario, dict):
@@ -251,16 +264,15 @@ def parse_scenario(scenario: Any, width: int, height: int) -> Layout:
     if scenario.get("width") != width or scenario.get("height") != height:
         raise ProtocolError(
             "invalid_settings",
-            f"scenario is {scenario.get('width')}x{scenario.get('height')} but the session grid is {width}x{height}; "
-            "set the width and height settings to the scenarios' size",
+            f"a scenario is {scenario.get('width')}x{scenario.get('height')}, the session grid is "
+            f"{width}x{height}; set the width and height settings to the scenarios' size",
         )
     start = cell(scenario.get("start"), "start")
-    obstacle_list = scenario.get("obstacles")
-    if not isinstance(obstacle_list, list):
+    if not isinstance(scenario.get("obstacles"), list):
         raise ProtocolError("invalid_settings", "scenario obstacles must be a list of [x, y] cells")
-    obstacles = [cell(value, "obstacle") for value in obstacle_list]
+    obstacles = [cell(value, "obstacle") for value in scenario["obstacles"]]
     if len(set(obstacles)) != len(obstacles):
-        raise ProtocolError("invalid_settings", "scenario repeats an obstacle cell")
+        raise ProtocolError("invalid_settings", "a scenario repeats an obstacle cell")
     if start in obstacles:
         raise ProtocolError("invalid_settings", f"scenario start {list(start)} is on an obstacle")
     return Layout(width, height, start, frozenset(obstacles))
@@ -276,7 +288,7 @@ class Environment:
         self.ended = False
 
     def reset(self, layout: Layout) -> None:
-        """Start an episode on ``layout``: the robot at the start, only the start (or its window) covered."""
+        """Start an episode: the robot at the start, only the start (or its window) covered."""
         self.layout = layout
         self.position = layout.start
         self.coverable = len(coverable_cells(layout))
@@ -296,14 +308,17 @@ class Environment:
         layout = self.layout
         dx, dy = MOVES[action]
         target = (self.position[0] + dx, self.position[1] + dy)
-        self.collided = layout.inside(*target) and target in layout.obstacles
+        self.collided = target in layout.obstacles
         if layout.free(*target):
             self.position = target  # off the grid or into an obstacle: the robot stays
         before = len(self.covered)
         if not self.collided:
             self.cover(window(*self.position))
         success = not self.collided and len(self.covered) == self.coverable
-        reward = -0.1 + 0.1 * (len(self.covered) - before) + (-10.0 if self.collided else 0.01) + (10.0 if success else 0.0)
+        # The paper reward (eqs. 22-25).
+        reward = -0.1 + 0.1 * (len(self.covered) - before)
+        reward += -10.0 if self.collided else 0.01
+        reward += 10.0 if success else 0.0
         self.length += 1
         self.episode_return += reward
         terminated = self.collided or success
@@ -311,10 +326,15 @@ class Environment:
         self.ended = terminated or truncated
         return reward, terminated, truncated
 
+    @property
+    def success(self) -> bool:
+        """Whether every coverable cell is covered without a collision."""
+        return not self.collided and len(self.covered) == self.coverable
+
     def observation(self) -> np.ndarray:
         """The ``paper`` observation: scaled position, the 8 ray readings, the covered fraction."""
         layout, (x, y) = self.layout, self.position
-        rays = [1.0 if layout.inside(x + dx, y + dy) and (x + dx, y + dy) in layout.obstacles else 0.0 for dx, dy in RAYS]
+        rays = [1.0 if (x + dx, y + dy) in layout.obstacles else 0.0 for dx, dy in RAYS]
         covered = len(self.covered) / (layout.width * layout.height)
         return np.array([x / (layout.width - 1), y / (layout.height - 1), *rays, covered], dtype=np.float32)
 
@@ -349,17 +369,16 @@ DEFAULT_SETTINGS = {
 }
 
 
-def validate_settings(given: Any, max_envs: int) -> dict:
+def validate_settings(given: dict, max_envs: int) -> dict:
     """Fill in the defaults and check every setting; raise ``invalid_settings`` when one is wrong."""
-    if not isinstance(given, dict):
-        raise ProtocolError("bad_request", "settings must be a map")
     settings = dict(DEFAULT_SETTINGS)
-    settings.update({key: value for key, value in given.items() if key in DEFAULT_SETTINGS})  # unknown keys ignored
+    settings.update({key: value for key, value in given.items() if key in DEFAULT_SETTINGS})
 
     def integer(key: str, low: int, high: int) -> None:
-        value = settings[key]
-        if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
-            raise ProtocolError("invalid_settings", f"{key} must be an integer in {low}..{high}, got {value!r}")
+        if not is_int(settings[key]) or not low <= settings[key] <= high:
+            raise ProtocolError(
+                "invalid_settings", f"{key} must be an integer in {low}..{high}, got {settings[key]!r}"
+            )
 
     def choice(key: str, options: list[str]) -> None:
         if not isinstance(settings[key], str) or settings[key] not in options:
@@ -380,7 +399,7 @@ def validate_settings(given: Any, max_envs: int) -> dict:
     choice("initial_coverage", ["start", "window"])
     if settings["scenarios"] is not None:
         if not isinstance(settings["scenarios"], list) or not settings["scenarios"]:
-            raise ProtocolError("invalid_settings", "scenarios must be null or a non-empty list of Scenario maps")
+            raise ProtocolError("invalid_settings", "scenarios must be null or a non-empty list of Scenarios")
         for scenario in settings["scenarios"]:
             parse_scenario(scenario, settings["width"], settings["height"])
     return settings
@@ -394,21 +413,24 @@ class Session:
         self.client = client
         self.settings = settings
         self.num_envs = settings["num_envs"]
-        self.envs = [Environment(settings["max_steps"], settings["initial_coverage"]) for _ in range(self.num_envs)]
+        self.envs = [Environment(settings["max_steps"], settings["initial_coverage"])
+                     for _ in range(self.num_envs)]
         self.rng = np.random.default_rng(settings["seed"])  # seed None: fresh entropy
-        scenarios = settings["scenarios"]
-        self.scenarios = None if scenarios is None else [parse_scenario(s, settings["width"], settings["height"]) for s in scenarios]
-        self.next_scenario = self.num_envs  # after env i took scenario i, later resets take the next ones
+        self.scenarios = None
+        if settings["scenarios"] is not None:
+            self.scenarios = [parse_scenario(s, settings["width"], settings["height"])
+                              for s in settings["scenarios"]]
+        self.next_scenario = self.num_envs  # env i takes scenario i first; later resets the next ones
         self.steps = 0
         self.created = time.time()
 
-    def new_layout(self, index: int) -> Layout:
-        """The layout for the next episode of environment ``index`` (section 7)."""
+    def new_layout(self, i: int) -> Layout:
+        """The layout for the next episode of environment ``i`` (section 7)."""
         if self.scenarios is None:
             s = self.settings
             return random_layout(self.rng, s["width"], s["height"], s["obstacles"], s["completable"])
-        if self.envs[index].layout is None:  # the first reset of environment i takes scenario i
-            return self.scenarios[index % len(self.scenarios)]
+        if self.envs[i].layout is None:  # the first reset of environment i takes scenario i
+            return self.scenarios[i % len(self.scenarios)]
         layout = self.scenarios[self.next_scenario % len(self.scenarios)]
         self.next_scenario += 1
         return layout
@@ -421,51 +443,53 @@ class Session:
         for i in indices:
             self.envs[i].reset(self.new_layout(i))
         envs = [self.envs[i] for i in indices]
-        return {
-            "obs": self.observations(envs),
-            "info": {**self.state_info(envs), "coverable": np.array([e.coverable for e in envs], dtype="<i4"),
-                     "scenario": [e.layout.to_scenario() for e in envs]},
-            "index": np.array(indices, dtype="<i4"),
-        }
+        info = self.state_info(envs)
+        info["coverable"] = np.array([env.coverable for env in envs], dtype="<i4")
+        info["scenario"] = [env.layout.to_scenario() for env in envs]
+        return {"obs": self.observations(envs), "info": info, "index": np.array(indices, dtype="<i4")}
 
     def step(self, actions: np.ndarray) -> dict:
         """Step every environment once; the reply of section 4.4. A rejected step changes nothing."""
         if any(env.layout is None for env in self.envs):
-            raise ProtocolError("needs_reset", "this session has not been reset yet: send reset before step")
+            raise ProtocolError("needs_reset", "this session was never reset: send reset before step")
         if actions.ndim != 1 or len(actions) != self.num_envs:
-            raise ProtocolError("wrong_action_count", f"got actions of shape {list(actions.shape)}, this session has {self.num_envs} environments")
+            raise ProtocolError(
+                "wrong_action_count",
+                f"got actions of shape {list(actions.shape)}, send one per environment ({self.num_envs})",
+            )
         bad = [int(a) for a in actions if not 0 <= int(a) < len(MOVES)]
         if bad:
-            raise ProtocolError("invalid_action", f"actions must be in 0..{len(MOVES) - 1} (Discrete(4)), got {bad}")
-        ended_before = [i for i, env in enumerate(self.envs) if env.ended]
-        if ended_before:  # only possible with autoreset false
-            raise ProtocolError("needs_reset", f"environments {ended_before} ended: reset them (index={ended_before}) before stepping")
+            raise ProtocolError("invalid_action", f"actions must be in 0..3 (Discrete(4)), got {bad}")
+        ended = [i for i, env in enumerate(self.envs) if env.ended]
+        if ended:  # only possible with autoreset false
+            raise ProtocolError("needs_reset", f"environments {ended} ended: reset index={ended} first")
 
         results = [env.step(int(a)) for env, a in zip(self.envs, actions)]
         self.steps += 1
         reply = {
             "obs": self.observations(self.envs),
-            "reward": np.array([r for r, _, _ in results], dtype="<f4"),
-            "terminated": np.array([t for _, t, _ in results], dtype="|b1"),
-            "truncated": np.array([t for _, _, t in results], dtype="|b1"),
+            "reward": np.array([reward for reward, _, _ in results], dtype="<f4"),
+            "terminated": np.array([terminated for _, terminated, _ in results], dtype="|b1"),
+            "truncated": np.array([truncated for _, _, truncated in results], dtype="|b1"),
             "info": self.state_info(self.envs),
             "final": None,
             "reset": None,
         }
         ended = [i for i, env in enumerate(self.envs) if env.ended]
-        if ended:
-            envs = [self.envs[i] for i in ended]
-            reply["final"] = {
-                "index": np.array(ended, dtype="<i4"),
-                "obs": reply["obs"][ended],
-                "info": {**self.state_info(envs),
-                         "coverable": np.array([e.coverable for e in envs], dtype="<i4"),
-                         "success": np.array([len(e.covered) == e.coverable and not e.collided for e in envs], dtype="|b1"),
-                         "length": np.array([e.length for e in envs], dtype="<i4"),
-                         "return": np.array([e.episode_return for e in envs], dtype="<f4")},
-            }
-        if ended and self.settings["autoreset"]:
-            reset = self.reset(None, ended)  # obs[i] and info[i] become the next episode's first state
+        if not ended:
+            return reply
+
+        # The summary of the episodes that ended, taken before any autoreset.
+        envs = [self.envs[i] for i in ended]
+        final_info = self.state_info(envs)
+        final_info["coverable"] = np.array([env.coverable for env in envs], dtype="<i4")
+        final_info["success"] = np.array([env.success for env in envs], dtype="|b1")
+        final_info["length"] = np.array([env.length for env in envs], dtype="<i4")
+        final_info["return"] = np.array([env.episode_return for env in envs], dtype="<f4")
+        reply["final"] = {"index": np.array(ended, dtype="<i4"), "obs": reply["obs"][ended], "info": final_info}
+
+        if self.settings["autoreset"]:  # obs[i] and info[i] become the next episode's first state
+            reset = self.reset(None, ended)
             reply["obs"][ended] = reset["obs"]
             for key in ("position", "covered", "collided"):
                 reply["info"][key][ended] = reset["info"][key]
@@ -502,23 +526,38 @@ class MinimalSimulator:
     :param max_request_bytes: longest request payload before ``too_large``
     """
 
-    def __init__(self, zsession: zenoh.Session, sim_id: str, max_sessions: int = 64, max_envs: int = 1024,
-                 max_request_bytes: int = 4 * 1024 * 1024) -> None:
+    def __init__(
+        self,
+        zsession: zenoh.Session,
+        sim_id: str,
+        max_sessions: int = 64,
+        max_envs: int = 1024,
+        max_request_bytes: int = 4 * 1024 * 1024,
+    ) -> None:
         self.sim_id = sim_id
-        self.limits = {"max_request_bytes": max_request_bytes, "max_sessions": max_sessions, "max_envs_per_session": max_envs}
+        self.limits = {
+            "max_request_bytes": max_request_bytes,
+            "max_sessions": max_sessions,
+            "max_envs_per_session": max_envs,
+        }
         self.lock = threading.Lock()  # Zenoh calls back from its own threads: one request at a time
         self.sessions: dict[str, Session] = {}
-        self.closed: dict[str, float] = {}  # closed session id -> time it was closed
+        self.closed: dict[str, float] = {}  # closed session id -> when it was closed
         self.greeted: set[str] = set()  # clients that completed hello
         self.recent_steps: collections.deque[tuple[float, int]] = collections.deque()
         self.operations: dict[str, Callable[[dict], dict]] = {
-            "hello": self.hello, "create": self.create, "reset": self.reset,
-            "step": self.step, "close": self.close, "status": self.status,
+            "hello": self.hello,
+            "create": self.create,
+            "reset": self.reset,
+            "step": self.step,
+            "close": self.close,
+            "status": self.status,
         }
-        # Declare the queryable first, then the liveliness token that tells clients we are here.
+        # Serve first, then announce: the liveliness token tells clients we are here.
+        liveliness = zsession.liveliness()
         self.queryable = zsession.declare_queryable(f"covrl/sim/{sim_id}/rpc/*", self.on_query)
-        self.client_watch = zsession.liveliness().declare_subscriber("covrl/alive/client/*", self.on_client_token)
-        self.token = zsession.liveliness().declare_token(f"covrl/alive/sim/{sim_id}")
+        self.client_watch = liveliness.declare_subscriber("covrl/alive/client/*", self.on_client_token)
+        self.token = liveliness.declare_token(f"covrl/alive/sim/{sim_id}")
 
     # -- plumbing --------------------------------------------------------------------------
 
@@ -536,7 +575,7 @@ class MinimalSimulator:
             query.reply_err(encode({"code": "internal", "message": f"{type(exc).__name__}: {exc}"}))
 
     def dispatch(self, op: str, payload: bytes) -> dict:
-        """Decode the request and run operation ``op``."""
+        """Find operation ``op``, decode the request and run it."""
         if op not in self.operations:
             raise ProtocolError("unknown_op", f"no operation {op!r}; the operations are {sorted(self.operations)}")
         return self.operations[op](decode_request(payload, self.limits["max_request_bytes"]))
@@ -552,7 +591,7 @@ class MinimalSimulator:
                 self.forget(session_id)
 
     def forget(self, session_id: str) -> None:
-        """Drop a session and remember its id as closed."""
+        """Drop a session and remember its id as closed (for an hour)."""
         del self.sessions[session_id]
         now = time.time()
         self.closed[session_id] = now
@@ -567,7 +606,9 @@ class MinimalSimulator:
             raise ProtocolError("closed_session", f"session {session_id[:8]}... was closed; create a new one")
         session = self.sessions.get(session_id)
         if session is None or session.client != client:
-            raise ProtocolError("unknown_session", f"no session {session_id[:8]}... for client {client!r}; create one first")
+            raise ProtocolError(
+                "unknown_session", f"no session {session_id[:8]}... for client {client!r}; create one first"
+            )
         return session
 
     # -- operations --------------------------------------------------------------------------
@@ -583,8 +624,11 @@ class MinimalSimulator:
         if not re.match(r"^\d+\.\d+\.\d+$", version):
             raise ProtocolError("bad_request", f"protocol must be MAJOR.MINOR.PATCH, got {version!r}")
         if version.split(".")[0] != PROTOCOL_VERSION.split(".")[0]:
-            raise ProtocolError("version_mismatch", f"client speaks protocol {version}, simulator speaks {PROTOCOL_VERSION}; "
-                                                    "use a client and a simulator of the same MAJOR version")
+            raise ProtocolError(
+                "version_mismatch",
+                f"client speaks protocol {version}, simulator speaks {PROTOCOL_VERSION}; "
+                "use a client and a simulator of the same MAJOR version",
+            )
         self.greeted.add(client)
         return {
             "protocol": PROTOCOL_VERSION,
@@ -601,39 +645,47 @@ class MinimalSimulator:
             raise ProtocolError("no_handshake", f"client {client!r} has not sent hello; send hello before create")
         settings = validate_settings(require(request, "settings", dict), self.limits["max_envs_per_session"])
         if len(self.sessions) >= self.limits["max_sessions"]:
-            raise ProtocolError("limit_reached", f"this simulator already holds {len(self.sessions)} sessions; close one or use another simulator")
+            raise ProtocolError(
+                "limit_reached", f"this simulator holds {len(self.sessions)} sessions already; close one first"
+            )
         session = Session(secrets.token_hex(16), client, settings)  # 128 random bits
         self.sessions[session.id] = session
-        return {"session": session.id, "num_envs": session.num_envs, "observation_space": OBSERVATION_SPACE,
-                "action_space": ACTION_SPACE, "settings": settings}
+        return {
+            "session": session.id,
+            "num_envs": session.num_envs,
+            "observation_space": OBSERVATION_SPACE,
+            "action_space": ACTION_SPACE,
+            "settings": settings,
+        }
 
     def reset(self, request: dict) -> dict:
         """Section 4.3: reset some or all environments, optionally re-seeding."""
         session = self.session_of(request)
         seed = request.get("seed")
-        if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**63):
+        if seed is not None and not (is_int(seed) and 0 <= seed < 2**63):
             raise ProtocolError("bad_request", f"seed must be null or an integer in 0..2**63-1, got {seed!r}")
         index = request.get("index")
+        if isinstance(index, np.ndarray) and index.dtype.kind in "iu" and index.ndim == 1:
+            index = index.tolist()  # an integer Array is as good as a list
         if index is not None:
-            values = index.tolist() if isinstance(index, np.ndarray) and index.dtype.kind in "iu" and index.ndim == 1 else index
-            if not isinstance(values, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in values):
-                raise ProtocolError("bad_request", "index must be null or a list of environment indices")
-            if any(not 0 <= i < session.num_envs for i in values) or len(set(values)) != len(values):
-                raise ProtocolError("bad_request", f"index must list distinct environments in 0..{session.num_envs - 1}, got {values}")
-            index = values
+            if not isinstance(index, list) or not all(is_int(i) for i in index):
+                raise ProtocolError("bad_request", "index must be null or a list of environment numbers")
+            if any(not 0 <= i < session.num_envs for i in index) or len(set(index)) != len(index):
+                raise ProtocolError(
+                    "bad_request", f"index must list distinct environments of 0..{session.num_envs - 1}"
+                )
         return session.reset(seed, index)
 
     def step(self, request: dict) -> dict:
         """Section 4.4: step every environment of the session once."""
         session = self.session_of(request)
-        actions = require(request, "actions", (np.ndarray, list))
-        actions = np.asarray(actions)
+        actions = np.asarray(require(request, "actions", (np.ndarray, list)))
         if actions.dtype.kind not in "iu" and actions.size > 0:
             raise ProtocolError("invalid_action", f"actions must be integers, got dtype {actions.dtype.str}")
         reply = session.step(actions.astype(np.int64))
         now = time.time()
         self.recent_steps.append((now, session.num_envs))
-        while self.recent_steps and now - self.recent_steps[0][0] > 10.0:
+        while now - self.recent_steps[0][0] > LOAD_WINDOW_SECONDS:
             self.recent_steps.popleft()
         return reply
 
@@ -646,14 +698,21 @@ class MinimalSimulator:
     def status(self, request: dict) -> dict:
         """Section 4.6: what this simulator holds; session ids shortened to 8 characters."""
         now = time.time()
-        window_steps = sum(n for t, n in self.recent_steps if now - t <= 10.0)
+        recent = sum(n for t, n in self.recent_steps if now - t <= LOAD_WINDOW_SECONDS)
+        sessions = list(self.sessions.values())
         return {
             "simulator": self.describe(),
             "protocol": PROTOCOL_VERSION,
-            "sessions": [{"session": s.id[:8], "client": s.client, "num_envs": s.num_envs, "steps": s.steps,
-                          "created": s.created} for s in self.sessions.values()],
-            "load": {"sessions": len(self.sessions), "envs": sum(s.num_envs for s in self.sessions.values()),
-                     "steps_per_second": window_steps / 10.0},
+            "sessions": [
+                {"session": s.id[:8], "client": s.client, "num_envs": s.num_envs, "steps": s.steps,
+                 "created": s.created}
+                for s in sessions
+            ],
+            "load": {
+                "sessions": len(sessions),
+                "envs": sum(s.num_envs for s in sessions),
+                "steps_per_second": recent / LOAD_WINDOW_SECONDS,
+            },
         }
 
 
@@ -673,9 +732,12 @@ def zenoh_config(listen: list[str], connect: list[str]) -> zenoh.Config:
 def main(argv: list[str] | None = None) -> int:
     """Parse the command line, serve until SIGINT or SIGTERM, and return the exit code."""
     parser = argparse.ArgumentParser(description="A minimal covrl simulator written from PROTOCOL.md alone.")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7448")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint to connect to (a router or a peer)")
-    parser.add_argument("--id", default=f"sim-{secrets.token_hex(4)}", help="simulator id (default: sim- and 8 random hex digits)")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7448 (repeatable)")
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to, a router or a peer (repeatable)")
+    parser.add_argument("--id", default=f"sim-{secrets.token_hex(4)}",
+                        help="simulator id (default: sim- and 8 random hex digits)")
     parser.add_argument("--max-sessions", type=int, default=64)
     parser.add_argument("--max-envs", type=int, default=1024)
     parser.add_argument("--max-request-bytes", type=int, default=4 * 1024 * 1024)
@@ -688,8 +750,14 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     zsession = zenoh.open(zenoh_config(args.listen, args.connect))
     MinimalSimulator(zsession, args.id, args.max_sessions, args.max_envs, args.max_request_bytes)
-    endpoints = " ".join(args.listen + args.connect) or "zenoh (multicast scouting)"
-    print(f"covrl-sim {args.id} ready on {endpoints}", flush=True)
+    # The ready line of covrl's own simulator: the listen endpoints, else the connect ones.
+    if args.listen:
+        where = ", ".join(args.listen)
+    elif args.connect:
+        where = "connect " + ", ".join(args.connect)
+    else:
+        where = "zenoh defaults (multicast scouting)"
+    print(f"covrl-sim {args.id} ready on {where}", flush=True)
     while not stop.wait(0.5):
         pass
     zsession.close()  # undeclares the liveliness token: clients see the simulator leave
