@@ -1,0 +1,35 @@
+# One image for every covrl process: simulator (`covrl sim serve`), trainer (`covrl train`),
+# router (`covrl router`) and the tools (`covrl sim list`, `covrl eval`, ...).
+#
+#   docker build -t covrl .
+#   docker run --rm covrl covrl --help
+#
+# docker-compose.yml runs a router, simulators and a trainer from it; see docs/deployment.md.
+
+FROM python:3.11-slim
+
+# No .pyc files in the image, unbuffered logs (a container's stdout goes straight to `docker logs`).
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# torch first, from the CPU wheel index and pinned: the default index would pull a CUDA build
+# several GB large. pyproject.toml pins the same version, so `.[train]` keeps this one.
+ARG TORCH_VERSION=2.13.0
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+RUN pip install --index-url "$TORCH_INDEX_URL" "torch==$TORCH_VERSION"
+
+WORKDIR /opt/covrl
+COPY . .
+RUN pip install ".[train]" && rm -rf build *.egg-info
+
+# Run as an unprivileged user; training runs and checkpoints go to the /runs volume.
+RUN useradd --create-home --uid 10001 --user-group covrl \
+    && mkdir -p /runs && chown covrl:covrl /runs
+USER covrl
+WORKDIR /runs
+VOLUME ["/runs"]
+EXPOSE 7447/tcp
+
+CMD ["covrl", "--help"]
