@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shlex
 import time
 from dataclasses import dataclass, field
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from stable_baselines3.common.logger import configure
 
 from protocol.client import SimClient
@@ -220,6 +222,11 @@ def run_training(
         "save_every": save_every,
         "protocol": PROTOCOL_VERSION,
     }
+
+    if "OMP_NUM_THREADS" not in os.environ:
+        # A 64-64 MLP is fastest on one thread, and the simulator process needs a core of its own:
+        # with torch's default (all cores) a 2-core machine trains about 4x slower.
+        torch.set_num_threads(1)
 
     with contextlib.ExitStack() as stack:
         # 2. The simulator: a local child process unless one was named.
