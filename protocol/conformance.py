@@ -254,7 +254,7 @@ class Rpc:
         try:
             value = decode(body)
         except ProtocolError as exc:
-            raise CheckFailed(f"the {'ok' if ok else 'err'} reply to {op!r} is not MessagePack: {exc.message}") from None
+            raise CheckFailed(f"the {'ok' if ok else 'err'} reply to {op!r} cannot be decoded: {exc.message}") from None
         expect(isinstance(value, dict), f"the reply to {op!r} is not a map (got {type(value).__name__})")
         if not ok:
             expect(isinstance(value.get("code"), str) and isinstance(value.get("message"), str),
@@ -1024,7 +1024,7 @@ class ConformanceSuite:
             try:
                 decoded.append(decode(raw))
             except ProtocolError as exc:
-                raise CheckFailed(f"a Frame is not MessagePack: {exc.message}") from None
+                raise CheckFailed(f"a Frame cannot be decoded: {exc.message}") from None
         seqs = []
         for frame, (kind, reply) in zip(decoded, zip(["reset", "step", "step", "step"], expected)):
             expect(field(frame, "session", "Frame") == info.id, "Frame session is not the full session id")
