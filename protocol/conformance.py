@@ -333,7 +333,7 @@ class ConformanceSuite:
         self.rpc: Rpc | None = None
         self.hello: dict[str, Any] | None = None
         self._tokens: list[Any] = []
-        self._sessions: list[SessionInfo] = []
+        self._opened: list[tuple[str, str]] = []  # (client, session id) to close after each check
 
     # -- running ---------------------------------------------------------------------------
 
@@ -388,6 +388,7 @@ class ConformanceSuite:
         return results
 
     def _run_one(self, name: str, method: Callable[[], str]) -> CheckResult:
+        """Run one check, turning its outcome (or exception) into a result; close its sessions."""
         if name not in ("discovery", "hello") and self.hello is None:
             return CheckResult(name, True, "not run: needs a simulator that answers hello", skipped=True)
         try:
@@ -404,6 +405,7 @@ class ConformanceSuite:
             self._close_sessions()
 
     def _cleanup(self) -> None:
+        """Close every session still open and undeclare the suite's client tokens."""
         self._close_sessions()
         for token in self._tokens:
             with contextlib.suppress(Exception):
@@ -413,11 +415,13 @@ class ConformanceSuite:
     # -- helpers ---------------------------------------------------------------------------
 
     def _require(self, capability: str) -> None:
+        """Skip the current check unless the simulator lists ``capability``."""
         if capability not in self.hello["capabilities"]:
             raise CheckSkipped(f"the simulator does not list the {capability!r} capability")
 
     @property
     def _limits(self) -> dict[str, int]:
+        """The ``limits`` of the hello reply."""
         return self.hello["limits"]
 
     def _new_client(self) -> str:
@@ -428,6 +432,7 @@ class ConformanceSuite:
         return client
 
     def _hello_request(self, client: str, version: str = PROTOCOL_VERSION) -> dict[str, Any]:
+        """A hello request from ``client`` speaking ``version``."""
         return {"protocol": version, "client": client, "capabilities": list(CAPABILITIES)}
 
     def _base_settings(self, **settings: Any) -> dict[str, Any]:
@@ -446,6 +451,7 @@ class ConformanceSuite:
             validate_id(session_id, "session id")
         except ValueError as exc:
             raise CheckFailed(str(exc)) from None
+        self._opened.append((client, session_id))
         info = SessionInfo(
             id=session_id,
             client=client,
@@ -454,29 +460,32 @@ class ConformanceSuite:
             observation_space=check_space(field(reply, "observation_space", "create reply"), "observation_space"),
             action_space=check_space(field(reply, "action_space", "create reply"), "action_space"),
         )
-        self._sessions.append(info)
         expect(info.num_envs == settings.get("num_envs", 1),
                f"create reply num_envs is {info.num_envs!r}, asked for {settings.get('num_envs', 1)}")
         expect(isinstance(info.settings, dict), "create reply settings is not a map")
         return info
 
     def _close_sessions(self) -> None:
-        for info in self._sessions:
+        """Close the sessions the current check opened (errors ignored: some are closed already)."""
+        for client, session_id in self._opened:
             with contextlib.suppress(Exception):
-                self.rpc.call("close", {"client": info.client, "session": info.id})
-        self._sessions.clear()
+                self.rpc.call("close", {"client": client, "session": session_id})
+        self._opened.clear()
 
     def _reset(self, info: SessionInfo, seed: int | None = None, index: list[int] | None = None) -> dict[str, Any]:
+        """Reset ``info`` (must succeed) and check the reply's format."""
         reply = self.rpc.ok("reset", {"client": info.client, "session": info.id, "seed": seed, "index": index})
         self._check_reset_reply(info, reply, list(range(info.num_envs)) if index is None else index)
         return reply
 
     def _step(self, info: SessionInfo, actions: np.ndarray) -> dict[str, Any]:
+        """Step ``info`` (must succeed) and check the reply's format."""
         reply = self.rpc.ok("step", {"client": info.client, "session": info.id, "actions": actions})
         self._check_step_reply(info, reply)
         return reply
 
     def _grid(self, info: SessionInfo) -> tuple[int, int]:
+        """The session's ``(width, height)``."""
         return info.settings.get("width", 9), info.settings.get("height", 9)
 
     def _check_reset_reply(self, info: SessionInfo, reply: dict[str, Any], index: list[int]) -> list[Scenario]:
@@ -554,6 +563,7 @@ class ConformanceSuite:
             expect_array(field(info, "action_mask", what), f"{what} action_mask", [k, 4], "|b1")
 
     def _random_actions(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` uniformly random actions of Discrete(4), as int64."""
         return rng.integers(0, 4, size=n).astype(np.int64)
 
     # -- checks: discovery and handshake ----------------------------------------------------
@@ -1234,6 +1244,7 @@ class ConformanceSuite:
 
 @contextlib.contextmanager
 def _zenoh_for(target: zenoh.Session | str | Sequence[str] | None, config_file: str | None) -> Iterator[zenoh.Session]:
+    """Yield ``target`` if it is a Zenoh session, else a session connected to it (closed afterwards)."""
     if isinstance(target, zenoh.Session):
         yield target
         return
