@@ -48,16 +48,7 @@ TEST_USERS = {"sim": "sim-test-password", "trainer": "trainer-test-password"}
 
 
 def covrl_command(*args: str) -> list[str]:
-    """The argv that runs ``covrl ARGS`` with this interpreter (no reliance on PATH).
-
-    ``covrl sim ...`` and ``covrl router`` run through the simulator package's own entry point
-    (``python -m sim_server serve`` == ``covrl sim serve``), so that they do not depend on the
-    other packages' commands importing.
-    """
-    if args[:1] == ("sim",):
-        return [sys.executable, "-m", "sim_server", *args[1:]]
-    if args[:1] == ("router",):
-        return [sys.executable, "-m", "sim_server", *args]
+    """The argv that runs ``covrl ARGS`` with this interpreter (no reliance on PATH)."""
     return [sys.executable, "-m", "covrl", *args]
 
 
