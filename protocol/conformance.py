@@ -47,6 +47,8 @@ DEFAULT_SETTINGS: dict[str, Any] = {
 SETTING_KEYS = (*DEFAULT_SETTINGS, "seed")
 # The largest request this suite sends to test ``too_large``; above it the check is skipped.
 MAX_TOO_LARGE_PROBE = 64 * 1024 * 1024
+# The most sessions the suite opens to test ``limit_reached``; with more room the check is skipped.
+MAX_SESSIONS_TO_FILL = 16
 # Tolerances when comparing a simulator's float32 values with the reference model.
 OBS_ATOL = 1e-5
 REWARD_ATOL = 1e-4
@@ -358,6 +360,7 @@ class ConformanceSuite:
             ("seeding", self.check_seeding),
             ("rejected_step_changes_nothing", self.check_rejected_step_changes_nothing),
             ("scenarios", self.check_scenarios),
+            ("unknown_fields_ignored", self.check_unknown_fields_ignored),
             ("status", self.check_status),
             ("stream", self.check_stream),
             ("client_liveliness", self.check_client_liveliness),
@@ -374,6 +377,7 @@ class ConformanceSuite:
             ("error_closed_session", self.check_error_closed_session),
             ("error_wrong_action_count", self.check_error_wrong_action_count),
             ("error_invalid_action", self.check_error_invalid_action),
+            ("error_limit_reached", self.check_error_limit_reached),
             ("alive_after_errors", self.check_alive_after_errors),
         ]
 
@@ -972,6 +976,21 @@ class ConformanceSuite:
                            "invalid_settings", f"a scenario with {what}")
         return "scenario i at env i's first reset; later resets take 2, 0, 1; malformed scenarios refused"
 
+    def check_unknown_fields_ignored(self) -> str:
+        """Unknown map keys are ignored (section 1): in hello, create, its settings, reset, step and close."""
+        extra = {"x_future_field": [1, "two", {"three": 3.0}]}
+        self.rpc.ok("hello", {**self._hello_request(self.client), **extra})
+        reply = self.rpc.ok("create", {"client": self.client, "settings": self._base_settings(num_envs=2, **extra),
+                                       **extra}, timeout=2 * self.timeout)
+        session_id = field(reply, "session", "create reply")
+        self._opened.append((self.client, session_id))
+        request = {"client": self.client, "session": session_id, **extra}
+        self.rpc.ok("reset", {**request, "seed": None, "index": None})
+        self.rpc.ok("step", {**request, "actions": np.zeros(2, np.int64)})
+        self.rpc.ok("status", extra)
+        self.rpc.ok("close", request)
+        return "an unknown field in every request (and in settings) was ignored"
+
     def check_status(self) -> str:
         """``status`` answers ``{}`` with simulator, protocol, sessions (ids shortened) and load."""
         info = self._create(**self._base_settings(num_envs=2))
@@ -1227,6 +1246,30 @@ class ConformanceSuite:
                            "invalid_action", f"actions {actions.tolist()}")
         self._step(info, np.zeros(3, np.int64))
         return "actions 4, -1 and 2**40 refused with invalid_action"
+
+    def check_error_limit_reached(self) -> str:
+        """``create`` beyond ``limits.max_sessions`` gets ``limit_reached`` (run only when the limit
+        is small enough to fill: at most MAX_SESSIONS_TO_FILL free sessions)."""
+        status = self.rpc.ok("status", {})
+        held = field(field(status, "load", "status reply"), "sessions", "status load")
+        room = self._limits["max_sessions"] - held
+        if room > MAX_SESSIONS_TO_FILL:
+            raise CheckSkipped(f"{room} sessions free (max_sessions {self._limits['max_sessions']}): too many "
+                               f"to fill (at most {MAX_SESSIONS_TO_FILL}); start the simulator with a lower limit")
+        request = {"client": self.client, "settings": self._base_settings()}
+        for _ in range(room + 1):  # one more than fits (another client may take some meanwhile)
+            reply = self.rpc.call("create", request, timeout=2 * self.timeout)
+            if not reply.ok:
+                break
+            self._opened.append((self.client, reply.value["session"]))
+        expect(not reply.ok, f"{room + 1} creates with {room} sessions free all succeeded; expected limit_reached")
+        expect(reply.code == "limit_reached",
+               f"create at the session limit: got [{reply.code}] {reply.value['message']!r}, expected limit_reached")
+        filled = len(self._opened)
+        self._close_sessions()
+        self._create(**self._base_settings())  # closing freed the room again
+        return (f"the create after {filled} more sessions (max_sessions {self._limits['max_sessions']}) "
+                "refused with limit_reached; closing one made room again")
 
     def check_alive_after_errors(self) -> str:
         """After the error storm the simulator still answers ``hello`` and its token is alive."""

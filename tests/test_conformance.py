@@ -13,11 +13,12 @@ import importlib.util
 import json
 import os
 import queue
+import re
 import signal
 import subprocess
 import sys
 import threading
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import pytest
 import zenoh
@@ -46,37 +47,51 @@ def run_command(*args: str, timeout: float = 120.0) -> subprocess.CompletedProce
 
 
 @pytest.fixture
-def minimal_sim() -> Iterator[tuple[str, str]]:
-    """The example simulator as a subprocess on a free loopback port: ``(endpoint, sim_id)``.
+def start_minimal_sim() -> Iterator[Callable[..., tuple[str, str]]]:
+    """Factory: ``start_minimal_sim(*extra_args)`` starts the example simulator as a subprocess on a
+    free loopback port and returns ``(endpoint, sim_id)`` once it printed its ready line.
 
-    It must print the ready line, and exit 0 on SIGTERM at teardown.
+    At teardown each one gets SIGTERM and must exit 0.
     """
-    endpoint, sim_id = f"tcp/127.0.0.1:{free_port()}", unique_id("minimal")
-    process = subprocess.Popen([sys.executable, str(MINIMAL_SIM), "--listen", endpoint, "--id", sim_id],
-                               cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    lines: queue.Queue[str | None] = queue.Queue()
-    output: list[str] = []
+    started: list[tuple[subprocess.Popen, list[str]]] = []
 
-    def drain() -> None:
-        for line in process.stdout:
-            output.append(line)
-            lines.put(line.rstrip("\n"))
-        lines.put(None)
+    def start(*extra_args: str) -> tuple[str, str]:
+        endpoint, sim_id = f"tcp/127.0.0.1:{free_port()}", unique_id("minimal")
+        command = [sys.executable, str(MINIMAL_SIM), "--listen", endpoint, "--id", sim_id, *extra_args]
+        process = subprocess.Popen(command, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                   text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        output: list[str] = []
+        started.append((process, output))
+        lines: queue.Queue[str | None] = queue.Queue()
 
-    threading.Thread(target=drain, daemon=True).start()
-    try:
+        def drain() -> None:
+            for line in process.stdout:
+                output.append(line)
+                lines.put(line.rstrip("\n"))
+            lines.put(None)
+
+        threading.Thread(target=drain, daemon=True).start()
         while True:
             line = lines.get(timeout=READY_TIMEOUT)
             assert line is not None, f"minimal_sim exited before its ready line:\n{''.join(output)}"
             if line == f"covrl-sim {sim_id} ready on {endpoint}":
-                break
-        yield endpoint, sim_id
-    finally:
+                return endpoint, sim_id
+
+    yield start
+    bad = []
+    for process, output in started:
         if process.poll() is None:
             process.send_signal(signal.SIGTERM)
         code = process.wait(timeout=EXIT_TIMEOUT)
-    assert code == 0, f"minimal_sim exited with {code} after SIGTERM:\n{''.join(output)}"
+        if code != 0:
+            bad.append(f"minimal_sim exited with {code} after SIGTERM:\n{''.join(output)}")
+    assert not bad, "\n".join(bad)
+
+
+@pytest.fixture
+def minimal_sim(start_minimal_sim: Callable[..., tuple[str, str]]) -> tuple[str, str]:
+    """The example simulator with default options: ``(endpoint, sim_id)``."""
+    return start_minimal_sim()
 
 
 def test_covrl_simulator_passes_every_check(sim_server: tuple[str, str]) -> None:
@@ -92,7 +107,23 @@ def test_minimal_sim_passes_every_check(minimal_sim: tuple[str, str]) -> None:
     results = run_conformance(endpoint, sim_id=sim_id)
     assert all_passed(results), failures(results)
     skipped = {r.name for r in results if r.skipped}
-    assert skipped == {"stream"}, f"only the stream check may be skipped (not listed), skipped: {skipped}"
+    # stream: capability not listed; limit_reached: 64 sessions are too many to fill.
+    assert skipped == {"stream", "error_limit_reached"}, f"unexpected skips: {skipped}"
+
+
+@pytest.mark.parametrize("simulator", ["covrl", "minimal"])
+def test_limit_reached_with_a_low_session_limit(
+    simulator: str, start_sim_server: Callable[..., Any], start_minimal_sim: Callable[..., tuple[str, str]]
+) -> None:
+    if simulator == "covrl":
+        sim = start_sim_server("--max-sessions", "6")
+        endpoint, sim_id = sim.endpoint, sim.sim_id
+    else:
+        endpoint, sim_id = start_minimal_sim("--max-sessions", "6")
+    results = run_conformance(endpoint, sim_id=sim_id)
+    assert all_passed(results), failures(results)
+    limit = next(r for r in results if r.name == "error_limit_reached")
+    assert not limit.skipped and "max_sessions 6" in limit.reason
 
 
 def test_suite_accepts_an_open_zenoh_session(minimal_sim: tuple[str, str]) -> None:
@@ -115,7 +146,7 @@ def test_conformance_command_exits_0_and_lists_the_checks(minimal_sim: tuple[str
     assert any(line.startswith("PASS error_invalid_action: ") for line in lines)
     assert any(line.startswith("SKIP stream: ") for line in lines)
     assert not any(line.startswith("FAIL") for line in lines)
-    assert lines[-1].endswith(" passed, 0 failed, 1 skipped"), lines[-1]
+    assert re.fullmatch(r"\d+ passed, 0 failed, 2 skipped", lines[-1]), lines[-1]
 
 
 def test_conformance_command_reports_a_missing_simulator(minimal_sim: tuple[str, str]) -> None:
