@@ -14,6 +14,7 @@ Read top to bottom, :func:`run_training`:
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import os
 import shlex
@@ -248,7 +249,8 @@ def run_training(
             if seed is not None:
                 model.set_random_seed(seed)
         else:
-            model = cls("MlpPolicy", env, seed=seed, device=device, verbose=0, **hyperparams)
+            # A copy: SB3 writes into policy_kwargs (A2C adds its optimizer class), settings stay JSON.
+            model = cls("MlpPolicy", env, seed=seed, device=device, verbose=0, **copy.deepcopy(hyperparams))
         run_dir.mkdir(parents=True, exist_ok=True)
         model.set_logger(configure(str(run_dir / "tb"), ["stdout", "tensorboard"] if verbose else ["tensorboard"]))
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())

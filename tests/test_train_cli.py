@@ -1,0 +1,171 @@
+"""``covrl train`` as a user runs it: subprocesses, real simulators, real Zenoh on loopback.
+
+Runs are a few thousand steps at most; long runs (``--steps 10000000``) are only ever
+interrupted or cut off by killing their simulator once a first checkpoint exists.
+"""
+
+from __future__ import annotations
+
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from conftest import REPO_ROOT, free_port, unique_id
+from protocol.codec import encode
+from protocol.keys import rpc_queryable, sim_token
+from protocol.transport import open_zenoh
+from trainer.checkpoints import load_policy, read_settings
+
+TRAIN = [sys.executable, "-m", "covrl", "train"]
+RUN_TIMEOUT = 120
+
+
+def covrl_train(*args: str, timeout: float = RUN_TIMEOUT) -> subprocess.CompletedProcess:
+    """Run ``covrl train ARGS`` to completion and return the finished process (text output)."""
+    return subprocess.run([*TRAIN, *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def start_covrl_train(*args: str) -> subprocess.Popen:
+    """Start ``covrl train ARGS`` in the background (text output on pipes)."""
+    return subprocess.Popen([*TRAIN, *args], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_file(pattern_dir: Path, pattern: str, process: subprocess.Popen, timeout: float = RUN_TIMEOUT) -> Path:
+    """Wait until a file matching ``pattern`` appears in ``pattern_dir`` while ``process`` runs."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = sorted(pattern_dir.glob(pattern))
+        if found:
+            return found[0]
+        if process.poll() is not None:
+            out, err = process.communicate()
+            raise AssertionError(f"covrl train exited with {process.returncode} early:\n{out}\n{err}")
+        time.sleep(0.1)
+    process.kill()
+    raise AssertionError(f"no {pattern} in {pattern_dir} after {timeout} s")
+
+
+def assert_one_line_error(result_stderr: str, *fragments: str) -> None:
+    """The user-facing error: no traceback, one ``covrl train: error:`` line containing ``fragments``."""
+    assert "Traceback" not in result_stderr, result_stderr
+    lines = [line for line in result_stderr.splitlines() if line.startswith("covrl train:")]
+    assert len(lines) == 1, result_stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+def test_ppo_run_with_a_local_simulator_then_resume(tmp_path):
+    run = tmp_path / "ppo-run"
+    result = covrl_train(
+        "--algo", "ppo", "--steps", "1536", "--n-envs", "2", "--set", "n_steps=128", "n_epochs=2",
+        "--save-every", "512", "--seed", "1", "--out", str(run),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "started local simulator local-" in result.stdout and str(run / "model.zip") in result.stdout
+    assert (run / "settings.json").is_file() and list((run / "tb").glob("events.out.tfevents.*"))
+    names = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert names == ["step_000000512.zip", "step_000001024.zip", "step_000001536.zip"]
+
+    model, settings = load_policy(run / "model.zip", device="cpu")
+    assert model.num_timesteps == 1536 and settings["algo"] == "ppo"
+    assert settings["env"]["obstacles"] == 0 and settings["env"]["observation"] == "paper"
+    assert settings["hyperparams"]["n_steps"] == 128 and settings["hyperparams"]["vf_coef"] == 0.05
+    assert model.n_steps == 128 and model.vf_coef == 0.05
+
+    resumed = covrl_train("--resume", str(run / "checkpoints" / "step_000001536.zip"), "--steps", "2048")
+    assert resumed.returncode == 0, resumed.stderr
+    assert read_settings(run / "model.zip")["num_timesteps"] == 2048
+    assert (run / "checkpoints" / "step_000002048.zip").is_file()
+    assert len(list((run / "tb").glob("events.out.tfevents.*"))) == 2  # same run directory, continued
+
+
+def test_a2c_run_interrupted_by_ctrl_c_prints_a_resume_command_that_works(sim_server, tmp_path):
+    endpoint, sim_id = sim_server
+    run = tmp_path / "a2c-run"
+    process = start_covrl_train(
+        "--algo", "a2c", "--steps", "10000000", "--n-envs", "2", "--save-every", "200",
+        "--connect", endpoint, "--sim", sim_id, "--out", str(run),
+    )  # fmt: skip
+    wait_for_file(run / "checkpoints", "step_*.zip", process)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr, stderr
+    line = next(line for line in stderr.splitlines() if "resume with: " in line)
+    checkpoint = Path(line.split("checkpoint saved to ")[1].split(";")[0])
+    model, settings = load_policy(checkpoint, device="cpu")
+    assert settings["algo"] == "a2c" and settings["hyperparams"]["n_steps"] == 5 and model.num_timesteps >= 200
+
+    command = shlex.split(line.split("resume with: ")[1])
+    assert command[:4] == ["covrl", "train", "--resume", str(checkpoint)]
+    assert command[command.index("--connect") + 1] == endpoint and command[command.index("--sim") + 1] == sim_id
+    target = model.num_timesteps + 100
+    command[command.index("--steps") + 1] = str(target)  # the printed command, shortened
+    resumed = covrl_train(*command[2:])
+    assert resumed.returncode == 0, resumed.stderr
+    assert read_settings(run / "model.zip")["num_timesteps"] >= target
+
+
+def test_simulator_killed_mid_run_saves_a_checkpoint_and_says_how_to_resume(start_sim_server, tmp_path):
+    sim = start_sim_server()
+    run = tmp_path / "lost-run"
+    process = start_covrl_train(
+        "--algo", "ppo", "--steps", "10000000", "--n-envs", "2", "--set", "n_steps=64", "n_epochs=1",
+        "--save-every", "256", "--connect", sim.endpoint, "--sim", sim.sim_id, "--out", str(run),
+    )  # fmt: skip
+    wait_for_file(run / "checkpoints", "step_*.zip", process)
+    sim.process.kill()
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 2, stderr
+    assert_one_line_error(stderr, f"lost the simulator {sim.sim_id}", "checkpoint saved to", "resume with: covrl train --resume")
+    checkpoint = Path(stderr.split("checkpoint saved to ")[1].split(";")[0])
+    assert checkpoint.is_file() and read_settings(checkpoint)["num_timesteps"] >= 256
+
+
+def test_no_simulator_is_one_clear_line_and_exit_2(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    result = covrl_train("--algo", "ppo", "--steps", "100", "--connect", endpoint, "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert_one_line_error(result.stderr, endpoint, "covrl sim serve --listen")
+
+
+def test_protocol_version_mismatch_names_both_versions(tmp_path):
+    """A fake simulator that refuses every request as a protocol 2.0.0 simulator would."""
+    endpoint, fake = f"tcp/127.0.0.1:{free_port()}", unique_id("fake")
+    refusal = encode({"code": "version_mismatch", "message": "client speaks protocol 1.0.0, simulator speaks 2.0.0"})
+
+    def refuse(query: zenoh.Query) -> None:
+        query.reply_err(refusal)
+
+    zsession = open_zenoh(listen=[endpoint])
+    try:
+        queryable = zsession.declare_queryable(rpc_queryable(fake), refuse)
+        token = zsession.liveliness().declare_token(sim_token(fake))
+        result = covrl_train("--algo", "ppo", "--steps", "100", "--connect", endpoint, "--out", str(tmp_path / "run"))
+        token.undeclare()
+        queryable.undeclare()
+    finally:
+        zsession.close()
+    assert result.returncode == 2
+    assert_one_line_error(result.stderr, "1.0.0", "2.0.0")
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--algo", "ppo", "--set", "n_step=64"], "'n_step'"),
+        (["--algo", "a2c", "--set", "batch_size=64"], "'batch_size'"),
+        (["--steps", "100"], "--algo is required"),
+        (["--resume", "no-such-checkpoint.zip"], "no-such-checkpoint.zip"),
+    ],
+)
+def test_invalid_arguments_are_one_line_and_exit_2(args, fragment):
+    result = covrl_train(*args)
+    assert result.returncode == 2
+    assert_one_line_error(result.stderr, fragment)

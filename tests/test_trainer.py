@@ -1,0 +1,254 @@
+"""The trainer's environments, hyperparameters, callbacks and checkpoints, in process.
+
+Environments talk to real simulator processes over real Zenoh on loopback (conftest fixtures).
+"""
+
+from __future__ import annotations
+
+import warnings
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gymnasium_check_env
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+from protocol.client import SimClient
+from trainer import RemoteCoverageEnv, RemoteVecEnv
+from trainer.callbacks import CheckpointCallback, CoverageStatsCallback, paper_milestones, steps_label
+from trainer.checkpoints import load_policy, read_settings, save_checkpoint
+from trainer.hyperparams import (
+    HyperparamError,
+    default_hyperparams,
+    parse_value,
+    resolve_hyperparams,
+)
+from trainer.vec_env import split_envs
+
+
+# --- RemoteCoverageEnv -------------------------------------------------------------------
+
+
+def test_remote_env_passes_gymnasium_and_sb3_env_checkers(sim_server):
+    endpoint, sim_id = sim_server
+    env = RemoteCoverageEnv(connect=endpoint, sim_id=sim_id, obstacles=5, seed=0)
+    try:
+        assert env.observation_space.shape == (11,) and env.observation_space.dtype == np.float32
+        assert env.action_space.n == 4
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no spec" and similar advice, not failures
+            gymnasium_check_env(env, skip_render_check=True)
+            sb3_check_env(env, warn=False)
+    finally:
+        env.close()
+
+
+def test_remote_env_reset_seed_reproduces_the_layout_and_info(sim_server):
+    endpoint, sim_id = sim_server
+    with RemoteCoverageEnv(connect=endpoint, sim_id=sim_id, obstacles=5) as env:
+        obs_a, info_a = env.reset(seed=7)
+        obs_b, info_b = env.reset(seed=7)
+        _, info_c = env.reset(seed=8)
+        assert np.array_equal(obs_a, obs_b)
+        assert info_a["scenario"] == info_b["scenario"]
+        assert info_a["scenario"] != info_c["scenario"]
+        assert len(info_a["scenario"]["obstacles"]) == 5
+        assert info_a["covered"] >= 1 and info_a["collided"] is False
+        assert tuple(info_a["position"]) == tuple(info_a["scenario"]["start"])
+        _, _, _, _, step_info = env.step(0)
+        assert {"position", "covered", "collided", "coverable", "scenario"} <= set(step_info)
+
+
+# --- RemoteVecEnv ------------------------------------------------------------------------
+
+
+def test_vec_env_autoreset_matches_a_single_env_stepped_alike(sim_server):
+    """Same seed, same actions: the autoresetting vector env must reproduce the gymnasium env,
+    with the ended episode's last observation in ``terminal_observation``."""
+    endpoint, sim_id = sim_server
+    settings = dict(obstacles=5, seed=1234, max_steps=12)
+    single = RemoteCoverageEnv(connect=endpoint, sim_id=sim_id, **settings)
+    vec = RemoteVecEnv(n_envs=1, connect=endpoint, sim_id=sim_id, **settings)
+    rng = np.random.default_rng(0)
+    ends = {"terminated": 0, "truncated": 0}
+    try:
+        obs, info = single.reset()
+        vec_obs = vec.reset()
+        assert np.array_equal(vec_obs[0], obs)
+        assert vec.reset_infos[0]["scenario"] == info["scenario"]
+        length, ret = 0, 0.0
+        for _ in range(150):
+            action = int(rng.integers(4))
+            obs, reward, terminated, truncated, info = single.step(action)
+            vec_obs, vec_rewards, vec_dones, vec_infos = vec.step(np.array([action]))
+            length, ret = length + 1, ret + reward
+            assert vec_rewards[0] == pytest.approx(reward)
+            assert vec_dones[0] == (terminated or truncated)
+            vec_info = vec_infos[0]
+            if not (terminated or truncated):
+                assert np.array_equal(vec_obs[0], obs)
+                assert vec_info["TimeLimit.truncated"] is False and "terminal_observation" not in vec_info
+                continue
+            ends["terminated" if terminated else "truncated"] += 1
+            assert np.array_equal(vec_info["terminal_observation"], obs)
+            assert vec_info["TimeLimit.truncated"] == (truncated and not terminated)
+            assert vec_info["episode"]["l"] == length
+            assert vec_info["episode"]["r"] == pytest.approx(ret, abs=1e-4)
+            assert vec_info["is_success"] == info["is_success"]
+            assert vec_info["covered"] == info["covered"] and vec_info["collided"] == info["collided"]
+            assert vec_info["scenario"] == info["scenario"]
+            obs, info = single.reset()  # the vector env reset itself: same next layout
+            assert np.array_equal(vec_obs[0], obs)
+            assert vec.reset_infos[0]["scenario"] == info["scenario"]
+            length, ret = 0, 0.0
+    finally:
+        single.close()
+        vec.close()
+    assert ends["terminated"] > 0 and ends["truncated"] > 0, ends
+
+
+def test_vec_env_spreads_environments_over_two_simulators(start_sim_server):
+    sims = [start_sim_server(), start_sim_server()]
+    clients = [SimClient(sim.endpoint, sim_id=sim.sim_id) for sim in sims]
+    try:
+        vec = RemoteVecEnv(clients=clients, n_envs=5, obstacles=0, max_steps=10, seed=3)
+        try:
+            shares = [[s["num_envs"] for s in client.status()["sessions"]] for client in clients]
+            assert shares == [[3], [2]]
+            assert vec.reset().shape == (5, 11)
+            for step in range(1, 11):
+                obs, rewards, dones, infos = vec.step(np.full(5, step % 4))
+                assert obs.shape == (5, 11) and rewards.shape == (5,)
+            # 10 steps cannot cover a 9x9 grid: every episode is truncated by max_steps at once.
+            assert dones.all()
+            for info in infos:
+                assert info["TimeLimit.truncated"] is True
+                assert info["episode"]["l"] == 10 and info["is_success"] is False
+                assert info["terminal_observation"].shape == (11,)
+        finally:
+            vec.close()
+        assert all(client.status()["sessions"] == [] for client in clients)
+    finally:
+        for client in clients:
+            client.close()
+
+
+def test_split_envs():
+    assert split_envs(5, 2) == [3, 2]
+    assert split_envs(8, 3) == [3, 3, 2]
+    with pytest.raises(ValueError, match="at least the number of simulators"):
+        split_envs(1, 2)
+
+
+# --- hyperparameters ---------------------------------------------------------------------
+
+
+def test_defaults_are_the_papers_tables():
+    ppo, a2c = default_hyperparams("ppo"), default_hyperparams("a2c")
+    assert ppo["vf_coef"] == 0.05 and ppo["n_steps"] == 2048 and ppo["batch_size"] == 64
+    assert ppo["normalize_advantage"] is False and ppo["gae_lambda"] == 0.95 and ppo["learning_rate"] == 3e-4
+    assert a2c["n_steps"] == 5 and a2c["learning_rate"] == 7e-4 and a2c["gae_lambda"] == 1.0
+    for params in (ppo, a2c):
+        assert params["policy_kwargs"]["net_arch"] == {"pi": [64, 64], "vf": [64, 64]}
+        assert params["ent_coef"] == 0.001 and params["max_grad_norm"] == 0.5
+
+
+def test_config_file_then_set_flags_override_the_defaults(tmp_path):
+    config = tmp_path / "ppo.yaml"
+    config.write_text("n_steps: 256\nent_coef: 0.01\n")
+    params = resolve_hyperparams("ppo", config, ["ent_coef=0.02", "learning_rate=1e-3", "n_epochs=4.0"])
+    assert params["n_steps"] == 256 and params["ent_coef"] == 0.02
+    assert params["learning_rate"] == 1e-3 and isinstance(params["learning_rate"], float)
+    assert params["n_epochs"] == 4 and isinstance(params["n_epochs"], int)
+    assert params["vf_coef"] == 0.05  # untouched default
+    assert parse_value("[32, 32]") == [32, 32] and parse_value("false") is False
+
+
+@pytest.mark.parametrize(
+    "algo, overrides, message",
+    [
+        ("ppo", ["n_step=64"], "'n_step'.*did you mean 'n_steps'"),
+        ("a2c", ["batch_size=64"], "'batch_size' for a2c"),
+        ("ppo", ["n_steps=lots"], "'n_steps' for ppo must be a int"),
+        ("ppo", ["normalize_advantage=1"], "'normalize_advantage'"),
+        ("ppo", ["n_steps"], "key=value"),
+    ],
+)
+def test_bad_overrides_name_the_key(algo, overrides, message):
+    with pytest.raises(HyperparamError, match=message):
+        resolve_hyperparams(algo, None, overrides)
+
+
+def test_bad_config_file_key_is_named(tmp_path):
+    config = tmp_path / "bad.yaml"
+    config.write_text("gama: 0.9\n")
+    with pytest.raises(HyperparamError, match="'gama'.*did you mean 'gamma'"):
+        resolve_hyperparams("a2c", config)
+
+
+# --- callbacks ---------------------------------------------------------------------------
+
+
+def _drive(callback, counts):
+    """Feed a callback the step counts an SB3 model would reach, without a model."""
+    model = SimpleNamespace(num_timesteps=counts[0])
+    callback.model = model
+    callback.on_training_start({}, {})
+    for count in counts[1:]:
+        model.num_timesteps = count
+        callback.on_step()
+
+
+def test_checkpoints_at_milestones_and_periodically():
+    saved = []
+    callback = CheckpointCallback(lambda name: saved.append(name) or name, paper_milestones(0), save_every=40_000)
+    _drive(callback, list(range(0, 320_001, 16_384)))  # steps arrive in chunks that miss the exact marks
+    assert [n for n in saved if n.startswith("milestone")] == ["milestone_100k", "milestone_300k"]
+    periodic = [n for n in saved if n.startswith("step")]
+    assert periodic[0] == "step_000049152" and len(periodic) == 7  # first count past 40k, 80k, ... 280k
+    assert paper_milestones(5) == [10_000_000, 20_000_000, 40_000_000] and steps_label(40_000_000) == "40M"
+
+
+def test_resumed_training_does_not_repeat_milestones():
+    saved = []
+    callback = CheckpointCallback(lambda name: saved.append(name) or name, [100_000, 300_000], save_every=None)
+    _drive(callback, [150_000, 160_000, 310_000])
+    assert saved == ["milestone_300k"]
+
+
+def test_coverage_stats_average_finished_episodes():
+    stats = CoverageStatsCallback(window=2)
+    stats.model = SimpleNamespace(num_timesteps=0)
+    infos = [
+        [{"episode": {}, "is_success": True, "covered": 76, "coverable": 76}, {"covered": 3}],
+        [{"episode": {}, "is_success": False, "covered": 38, "coverable": 76}, {"covered": 4}],
+    ]
+    for step_infos in infos:
+        stats.update_locals({"infos": step_infos, "dones": np.array([True, False])})
+        stats.on_step()
+    assert stats.success_rate == 0.5 and stats.coverage_rate == 0.75 and stats.episodes == 2
+
+
+# --- checkpoints -------------------------------------------------------------------------
+
+
+def test_checkpoint_carries_settings_and_rebuilds_its_env(sim_server, tmp_path):
+    endpoint, sim_id = sim_server
+    settings = {"algo": "ppo", "env": {"obstacles": 3, "max_steps": 40, "observation": "paper"}}
+    vec = RemoteVecEnv(n_envs=2, connect=endpoint, sim_id=sim_id, **settings["env"])
+    try:
+        model = PPO("MlpPolicy", vec, n_steps=32, batch_size=32, n_epochs=1, device="cpu")
+        model.learn(64)
+        path = save_checkpoint(model, tmp_path / "checkpoints" / "ckpt.zip", settings)
+    finally:
+        vec.close()
+    assert sorted(p.name for p in path.parent.iterdir()) == ["ckpt.zip"]  # no temporary file left
+    assert read_settings(path)["num_timesteps"] == 64
+    loaded, stored = load_policy(path, device="cpu")
+    assert stored["env"] == settings["env"] and loaded.num_timesteps == 64
+    with RemoteCoverageEnv(connect=endpoint, sim_id=sim_id, **stored["env"]) as env:
+        obs, info = env.reset(seed=0)
+        assert len(info["scenario"]["obstacles"]) == 3
+        action, _ = loaded.predict(obs, deterministic=True)
+        assert env.action_space.contains(int(action))
