@@ -1,0 +1,26 @@
+"""Command line of the evaluation side: ``covrl eval``, ``covrl render``, ``covrl plot``, ``covrl watch``.
+
+``register(subparsers)`` adds them to the ``covrl`` command; each subparser sets
+``func(args) -> int`` (the exit code). Heavy libraries (SB3, Pillow, matplotlib, TensorBoard)
+are imported only by the command that needs them.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from evaluation.evaluate_cmd import add_eval_parser
+from evaluation.plot import add_plot_parser
+from evaluation.render import add_render_parser
+from evaluation.watch import add_watch_parser
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``eval``, ``render``, ``plot`` and ``watch`` to ``subparsers``.
+
+    :param subparsers: the ``covrl`` command's subparsers.
+    """
+    add_eval_parser(subparsers)
+    add_render_parser(subparsers)
+    add_plot_parser(subparsers)
+    add_watch_parser(subparsers)

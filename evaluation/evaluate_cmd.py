@@ -1,0 +1,156 @@
+"""``covrl eval``: evaluate policies and built-in agents on a scenario file, one row each.
+
+Every agent plays one episode per scenario through a simulator (a local simulator process
+unless ``--connect`` names one), and the results are printed as a table in the paper's columns
+(see :mod:`evaluation.metrics` for the definitions), optionally with one CSV row and one
+trajectory line per episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+from evaluation.agents import AGENTS, Agent, PolicyAgent, make_agent
+from evaluation.episodes import write_trajectories
+from evaluation.metrics import episode_metrics, summarize
+from evaluation.report import format_table, write_csv
+from evaluation.runner import Evaluation, evaluate
+from sim_server.layouts import Scenario, read_scenarios
+
+
+class _AppendAgent(argparse.Action):
+    """Collect ``--model`` and ``--agent`` into one list, in command-line order."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, value: Any, option: str | None = None) -> None:
+        entries = list(getattr(namespace, self.dest, None) or [])
+        entries.append((self.const, value))
+        setattr(namespace, self.dest, entries)
+
+
+def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``eval`` to the ``covrl`` subcommands."""
+    parser = subparsers.add_parser(
+        "eval",
+        help="evaluate policies and built-in agents on a scenario file",
+        description="Run one episode per scenario for each --model / --agent (one table row each, in the "
+        "order given) through a simulator, and print success %%, mean steps, coverage %%, redundancy %%, "
+        "best episode, the lower bound on steps, and the paper's redundancy reading.",
+    )
+    parser.add_argument("--model", dest="agents", action=_AppendAgent, const="model", metavar="PATH", help="a checkpoint written by covrl train (repeatable)")
+    parser.add_argument("--agent", dest="agents", action=_AppendAgent, const="agent", metavar="NAME", help=f"a built-in agent: {', '.join(AGENTS)} (repeatable)")
+    parser.add_argument("--list-agents", action="store_true", help="print the built-in agent names, one per line, and exit")
+    parser.add_argument("--scenarios", metavar="FILE", help="JSON Lines scenario file, e.g. scenarios/open-100.jsonl")
+    parser.add_argument("--connect", action="append", metavar="EP", help="Zenoh endpoint of a running simulator (default: start a local one)")
+    parser.add_argument("--sim", metavar="ID", help="id of the simulator to use (default: the first one found)")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
+    parser.add_argument("--csv", metavar="OUT", help="write one CSV row per episode")
+    parser.add_argument("--trajectories", metavar="OUT", help="write one JSON line per episode (positions and actions)")
+    parser.add_argument("--deterministic", action="store_true", help="policies take their most likely action instead of sampling")
+    parser.add_argument("--num-envs", type=int, default=64, metavar="N", help="scenarios played at once (default %(default)s)")
+    parser.add_argument("--max-steps", type=int, default=500, metavar="N", help="episode cap (default %(default)s, the paper's)")
+    parser.add_argument("--initial-coverage", choices=("start", "window"), default="start", help="coverage at reset for built-in agents (default %(default)s, the paper's); policies use their training setting")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random agent (default %(default)s)")
+    parser.set_defaults(func=run_eval, agents=None)
+    return parser
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """``covrl eval``: print the table; write the CSV and trajectories when asked.
+
+    :return: 0 on success, 2 on bad arguments or files, 1 when the simulator fails.
+    """
+    from protocol.errors import ProtocolError
+
+    if args.list_agents:
+        print("\n".join(AGENTS))
+        return 0
+    if not args.agents:
+        return _usage("give at least one --model PATH or --agent NAME (see --list-agents)")
+    if not args.scenarios:
+        return _usage("give --scenarios FILE, e.g. --scenarios scenarios/open-100.jsonl")
+    if args.num_envs < 1 or args.max_steps < 1:
+        return _usage("--num-envs and --max-steps must be positive")
+    try:
+        scenarios = read_scenarios(args.scenarios)
+        sizes = {(s.width, s.height) for s in scenarios}
+        if len(sizes) > 1:
+            raise ValueError(f"{args.scenarios} mixes grid sizes {sorted(sizes)}; use one size per file")
+        agents = [_build_agent(kind, value, args) for kind, value in args.agents]
+    except (OSError, ValueError) as exc:
+        return _usage(str(exc))
+    try:
+        evaluations = _run_all(agents, scenarios, args)
+    except (ProtocolError, RuntimeError) as exc:
+        print(f"covrl eval: {exc}", file=sys.stderr)
+        return 1
+    rows, summaries = [], []
+    for evaluation in evaluations:
+        metrics = [episode_metrics(e, scenarios[e.scenario]) for e in evaluation.episodes]
+        rows.extend(zip(evaluation.episodes, metrics))
+        summaries.append(summarize(evaluation.agent, metrics))
+    print(f"{args.scenarios}: {len(scenarios)} scenarios, one episode each, max {args.max_steps} steps")
+    print(format_table(summaries))
+    if args.csv:
+        write_csv(args.csv, rows)
+    if args.trajectories:
+        write_trajectories(args.trajectories, [episode for episode, _ in rows])
+    return 0
+
+
+def _usage(message: str) -> int:
+    print(f"covrl eval: {message}", file=sys.stderr)
+    return 2
+
+
+def _build_agent(kind: str, value: str, args: argparse.Namespace) -> Agent:
+    if kind == "agent":
+        agent = make_agent(value, seed=args.seed)
+        agent.initial_coverage = args.initial_coverage
+        return agent
+    path = Path(value)
+    if not path.is_file():
+        raise ValueError(f"no checkpoint at {value}; train one with: covrl train --out runs/NAME")
+    from trainer.checkpoints import load_policy
+
+    model, settings = load_policy(path, device="cpu")
+    return PolicyAgent(model, settings.get("env", {}), name=value, deterministic=args.deterministic)
+
+
+def _run_all(agents: list[Agent], scenarios: list[Scenario], args: argparse.Namespace) -> list[Evaluation]:
+    """Evaluate each agent in its own session on one simulator (started here unless ``--connect``)."""
+    from protocol.client import SimClient
+
+    with ExitStack() as stack:
+        if args.connect:
+            connect, sim_id = args.connect, args.sim
+        else:
+            from trainer.local_sim import LocalSimulator
+
+            local = stack.enter_context(LocalSimulator(extra_args=["--max-envs", str(max(args.num_envs, 1))]))
+            connect, sim_id = [local.endpoint], local.sim_id
+        client = stack.enter_context(SimClient(connect, sim_id=sim_id, zenoh_config=args.zenoh_config))
+        limit = int(client.hello.get("limits", {}).get("max_envs_per_session", args.num_envs))
+        num_envs = min(args.num_envs, limit)
+        evaluations = []
+        for agent in agents:
+            progress = _progress(agent.name, len(scenarios))
+            evaluations.append(evaluate(lambda s: client.create(**s), agent, scenarios, num_envs, args.max_steps, progress))
+            if progress is not None:
+                sys.stderr.write("\n")
+        return evaluations
+
+
+def _progress(name: str, total: int):
+    """A progress printer on stderr when it is a terminal, else None."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(done: int) -> None:
+        sys.stderr.write(f"\r{name}: {done}/{total} episodes")
+        sys.stderr.flush()
+
+    return show

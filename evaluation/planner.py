@@ -1,0 +1,175 @@
+"""Classical online coverage planners: nearest frontier, and a rollout planner built on it.
+
+Both plan on the robot's own map (:class:`~evaluation.robot_map.RobotMap`), optimistically:
+cells it has not sensed are assumed free. Only the first move of a plan is executed, and it
+always goes to a cell the rays have read as free (or off the grid, which stays put), so a
+planner never collides; the map is updated after every step and the plan is made again.
+
+*Nearest frontier* (the base policy): go to the nearest cell (shortest path over cells not
+known to be obstacles) whose 3x3 window still holds uncovered cells; among the nearest, take
+the one whose window uncovers most, then the first in a fixed cell order (the *preference*).
+
+*Rollout* (one-step lookahead over the base policy): for every safe move, simulate the move
+and then the base policy to the end of the coverage, on the optimistic map, with each of
+several cell preferences; take the move with the shortest simulated coverage (ties: the move
+that uncovers most now, then the first in action order). The simulation is exact on the
+optimistic map because the base policy's path only crosses cells whose windows are already
+covered, so it can jump straight to each target. A rollout never does worse than its base
+policy on a known map, and usually much better.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+from evaluation.bitgrid import BitGrid
+from evaluation.robot_map import RobotMap
+
+
+def cell_preferences(grid: BitGrid) -> list[tuple[int, ...]]:
+    """Cell orders that break ties between equally near, equally useful targets (higher first).
+
+    :return: five orders: nearest the border first, then row-major from the south-west, row-major
+        from the north-east, column-major from the south-west and column-major from the north-east.
+    """
+    w, h = grid.width, grid.height
+    cells = range(grid.size)
+    border = tuple(-min(c % w, w - 1 - c % w, c // w, h - 1 - c // w) for c in cells)
+    row_major = tuple(-c for c in cells)
+    column_major = tuple(-((c % w) * h + c // w) for c in cells)
+    return [border, row_major, tuple(-p for p in row_major), column_major, tuple(-p for p in column_major)]
+
+
+def nearest_target(
+    grid: BitGrid, position: int, uncovered: int, passable: int, preference: Sequence[int]
+) -> tuple[int, int] | None:
+    """The base policy's next target: the nearest passable cell whose window holds uncovered cells.
+
+    :param grid: the grid geometry.
+    :param position: the robot's cell (bit index).
+    :param uncovered: cells still to cover.
+    :param passable: cells the robot may cross.
+    :param preference: per-cell tie-break score, higher first (see :func:`cell_preferences`).
+    :return: ``(target cell, distance in moves)``, or None when no such cell is reachable.
+    """
+    useful = grid.dilate8(uncovered) & passable
+    if not useful:
+        return None
+    frontier = reached = 1 << position
+    distance = 0
+    hit = frontier & useful
+    while not hit:
+        frontier = grid.dilate4(frontier) & passable & ~reached
+        if not frontier:
+            return None
+        reached |= frontier
+        distance += 1
+        hit = frontier & useful
+    if not hit & (hit - 1):  # a single candidate
+        return hit.bit_length() - 1, distance
+    window = grid.window
+    target = max(grid.cells(hit), key=lambda c: ((window[c] & uncovered).bit_count(), preference[c]))
+    return target, distance
+
+
+def base_policy_cost(
+    grid: BitGrid, position: int, uncovered: int, passable: int, preference: Sequence[int]
+) -> int:
+    """Moves the base policy needs to cover ``uncovered`` from ``position`` on an optimistic map.
+
+    The window of ``position`` must already be covered (true after any step).
+
+    :return: the number of moves until no reachable cell is left uncovered.
+    """
+    window = grid.window
+    cost = 0
+    while True:
+        found = nearest_target(grid, position, uncovered, passable, preference)
+        if found is None:
+            return cost
+        position, distance = found
+        cost += distance
+        uncovered &= ~window[position]
+
+
+def first_move_towards(grid: BitGrid, robot: RobotMap, target: int) -> int:
+    """The first action of a shortest path from the robot to ``target`` over passable cells.
+
+    :raises ValueError: when ``target`` cannot be reached.
+    """
+    passable = robot.passable
+    # Grow a distance front from the target until it touches one of the robot's safe neighbours.
+    front = reached = 1 << target
+    while True:
+        for action, cell in enumerate(grid.neighbour[robot.position]):
+            if cell is not None and (front >> cell) & 1 and not (robot.obstacles >> cell) & 1:
+                return action
+        front = grid.dilate4(front) & passable & ~reached
+        if not front:
+            raise ValueError("the target cannot be reached from the robot's cell")
+        reached |= front
+
+
+class FrontierPlanner:
+    """Nearest-frontier coverage: walk to the nearest cell whose window still uncovers something.
+
+    :param grid: the grid geometry.
+    """
+
+    name = "frontier"
+
+    def __init__(self, grid: BitGrid) -> None:
+        self.grid = grid
+        self.preference = cell_preferences(grid)[0]
+
+    def act(self, robot: RobotMap) -> int:
+        """The next action for ``robot`` (0 east, 1 west, 2 north, 3 south); never a collision."""
+        grid, uncovered = self.grid, robot.uncovered
+        if grid.window[robot.position] & uncovered:
+            # Only at the start: covering its own window takes a step too, so take the best one.
+            return max(robot.safe_moves(), key=lambda a: (_gain(grid, robot, a, uncovered), -a))
+        found = nearest_target(grid, robot.position, uncovered, robot.passable, self.preference)
+        if found is None:
+            return robot.safe_moves()[0]  # nothing left that the robot can reach; the episode is ending
+        return first_move_towards(grid, robot, found[0])
+
+
+class RolloutPlanner:
+    """One-step rollout of the nearest-frontier policy under several tie-break orders.
+
+    :param grid: the grid geometry.
+    :param preferences: cell orders for the base policy (default :func:`cell_preferences`).
+    """
+
+    name = "rollout"
+
+    def __init__(self, grid: BitGrid, preferences: list[Sequence[int]] | None = None) -> None:
+        self.grid = grid
+        self.preferences = preferences if preferences is not None else cell_preferences(grid)
+
+    def act(self, robot: RobotMap) -> int:
+        """The next action for ``robot`` (0 east, 1 west, 2 north, 3 south); never a collision."""
+        grid, uncovered, passable = self.grid, robot.uncovered, robot.passable
+        best_action, best_key = None, None
+        for action in robot.safe_moves():
+            cell = _landing(grid, robot, action)
+            if cell == robot.position and not grid.window[cell] & uncovered:
+                continue  # a move off the grid that uncovers nothing is a wasted step
+            rest = uncovered & ~grid.window[cell]
+            cost = 1 + min(base_policy_cost(grid, cell, rest, passable, p) for p in self.preferences)
+            key = (cost, -(uncovered & grid.window[cell]).bit_count())
+            if best_key is None or key < best_key:
+                best_action, best_key = action, key
+        return best_action if best_action is not None else robot.safe_moves()[0]
+
+
+def _landing(grid: BitGrid, robot: RobotMap, action: int) -> int:
+    cell = grid.neighbour[robot.position][action]
+    return robot.position if cell is None else cell
+
+
+def _gain(grid: BitGrid, robot: RobotMap, action: int, uncovered: int) -> int:
+    return (grid.window[_landing(grid, robot, action)] & uncovered).bit_count()
+
+
+PLANNERS = {planner.name: planner for planner in (FrontierPlanner, RolloutPlanner)}

@@ -1,0 +1,217 @@
+"""Run one episode per scenario with an agent, many scenarios at a time, in one session.
+
+The session is created with the scenario list and ``autoreset`` (PROTOCOL.md 4.2 and 7):
+environment i plays scenario i first, and every later reset of any environment takes the next
+scenario of the list. The loop follows the ``reset`` blocks of the step replies to know which
+scenario each environment is playing (and checks each dealt layout against the list), records
+positions and actions per environment, and stops once every scenario has exactly one finished
+episode. Environments dealt a scenario a second time (the list wraps around) keep stepping
+but their episodes are ignored.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from evaluation.agents import Agent
+from evaluation.episodes import Episode
+from sim_server.layouts import Scenario
+
+
+class SessionLike(Protocol):
+    """What the loop needs from a session: :class:`protocol.client.RemoteSession` or :class:`~evaluation.inprocess.InProcessSession`."""
+
+    num_envs: int
+    settings: dict[str, Any]
+
+    def reset(self, seed: int | None = None, index: Sequence[int] | None = None) -> dict: ...
+
+    def step(self, actions: np.ndarray) -> dict: ...
+
+    def close(self) -> None: ...
+
+
+def session_settings(agent: Agent, scenarios: Sequence[Scenario], num_envs: int = 64, max_steps: int = 500) -> dict[str, Any]:
+    """The ``create`` settings of an evaluation session.
+
+    :param agent: the agent (adds the observation and reward presets it needs).
+    :param scenarios: the layouts, one episode each.
+    :param num_envs: environments stepped together (at most one per scenario).
+    :param max_steps: episode cap.
+    """
+    return {
+        "scenarios": [s.to_dict() for s in scenarios],
+        "width": scenarios[0].width,
+        "height": scenarios[0].height,
+        "num_envs": max(1, min(num_envs, len(scenarios))),
+        "max_steps": max_steps,
+        "autoreset": True,
+        **agent.session_settings(),
+    }
+
+
+@dataclass
+class Evaluation:
+    """One agent's evaluation: its episodes and the session settings they were played with.
+
+    :param agent: the agent's row label.
+    :param settings: the settings in force (``create``'s echo), e.g. ``initial_coverage``, ``max_steps``.
+    :param episodes: one episode per scenario, in scenario order.
+    """
+
+    agent: str
+    settings: dict[str, Any]
+    episodes: list[Episode]
+
+
+def evaluate(
+    open_session: Callable[[dict[str, Any]], SessionLike],
+    agent: Agent,
+    scenarios: Sequence[Scenario],
+    num_envs: int = 64,
+    max_steps: int = 500,
+    progress: Callable[[int], None] | None = None,
+) -> Evaluation:
+    """Open a session for ``agent``, play every scenario once, close the session.
+
+    :param open_session: creates a session from settings, e.g. ``lambda s: client.create(**s)``.
+    :param agent: the agent.
+    :param scenarios: the layouts (all of one grid size).
+    :param num_envs: environments stepped together.
+    :param max_steps: episode cap.
+    :param progress: called with the number of episodes finished, after each step that ends one.
+    :return: the episodes (one per scenario, in scenario order) and the session's settings.
+    """
+    if not scenarios:
+        raise ValueError("no scenarios to evaluate on; pass a scenario file with at least one layout")
+    session = open_session(session_settings(agent, scenarios, num_envs, max_steps))
+    try:
+        episodes = run_episodes(session, agent, scenarios, progress)
+    finally:
+        session.close()
+    return Evaluation(agent.name, dict(session.settings), episodes)
+
+
+class _Track:
+    """The episode an environment is playing: its scenario and what happened so far."""
+
+    def __init__(self, scenario: int | None, position: np.ndarray, covered: int) -> None:
+        self.scenario = scenario  # None: a repeated scenario whose episode is ignored
+        self.positions = [(int(position[0]), int(position[1]))]
+        self.actions: list[int] = []
+        self.covered_start = int(covered)
+
+
+def run_episodes(
+    session: SessionLike,
+    agent: Agent,
+    scenarios: Sequence[Scenario],
+    progress: Callable[[int], None] | None = None,
+) -> list[Episode]:
+    """Play every scenario once in an open autoreset session created with ``scenarios``.
+
+    :return: one :class:`Episode` per scenario, in scenario order.
+    :raises RuntimeError: when the simulator deals a layout that is not the next of the list, or
+        fails to end the episodes within the step cap.
+    """
+    n, total = session.num_envs, len(scenarios)
+    wanted = [s.to_dict() for s in scenarios]
+    agent.start(session.settings, n)
+    reply = session.reset()
+    info = reply["info"]
+    tracks: list[_Track] = []
+    for i in range(n):
+        _check_dealt(wanted, i, info["scenario"][i], i)
+        tracks.append(_Track(i if i < total else None, info["position"][i], info["covered"][i]))
+    dealt = n
+    agent.begin(np.arange(n), reply["obs"], info)
+    obs = reply["obs"]
+    results: list[Episode | None] = [None] * total
+    finished = 0
+    max_steps = int(session.settings.get("max_steps", 500))
+    coverage_rule = str(session.settings.get("initial_coverage", "start"))
+    budget = max_steps * (math.ceil(total / n) + 1)  # steps after which every episode must have ended
+    steps = 0
+    while finished < total:
+        steps += 1
+        if steps > budget:
+            raise RuntimeError(
+                f"the simulator ended only {finished} of {total} episodes in {budget} steps with max_steps={max_steps}; "
+                "check that it truncates episodes at max_steps (PROTOCOL.md 7)"
+            )
+        actions = np.asarray(agent.act(obs, info), dtype=np.int64)
+        out = session.step(actions)
+        obs, info, final, reset = out["obs"], out["info"], out.get("final"), out.get("reset")
+        ended = {} if final is None else {int(i): k for k, i in enumerate(final["index"])}
+        for i, track in enumerate(tracks):
+            track.actions.append(int(actions[i]))
+            position = final["info"]["position"][ended[i]] if i in ended else info["position"][i]
+            track.positions.append((int(position[0]), int(position[1])))
+        for i, k in ended.items():
+            track = tracks[i]
+            if track.scenario is None or results[track.scenario] is not None:
+                continue
+            results[track.scenario] = _episode(track, final["info"], k, bool(out["truncated"][i]), agent.name, coverage_rule, max_steps)
+            finished += 1
+        if reset is not None:
+            index = np.asarray(reset["index"], dtype=np.int64)
+            counts = np.zeros(len(index), dtype=bool)
+            for k, i in enumerate(index):
+                _check_dealt(wanted, dealt, reset["scenario"][k], int(i))
+                counts[k] = dealt < total
+                tracks[i] = _Track(dealt if counts[k] else None, info["position"][i], info["covered"][i])
+                dealt += 1
+            if counts.any():
+                starting = index[counts]
+                agent.begin(starting, obs[starting], {key: v[starting] for key, v in info.items() if isinstance(v, np.ndarray)})
+            if not counts.all():
+                agent.retire(index[~counts])
+        elif ended:
+            raise RuntimeError("the simulator ended episodes without resetting them; evaluation needs autoreset sessions")
+        if progress is not None and ended:
+            progress(finished)
+    return [episode for episode in results if episode is not None]
+
+
+def _layout_key(scenario: dict) -> tuple:
+    """A scenario map reduced to what defines the layout (obstacle order does not matter)."""
+    return (
+        int(scenario["width"]),
+        int(scenario["height"]),
+        tuple(int(v) for v in scenario["start"]),
+        tuple(sorted(tuple(int(v) for v in cell) for cell in scenario.get("obstacles") or [])),
+    )
+
+
+def _check_dealt(wanted: list[dict], number: int, scenario: dict, env: int) -> None:
+    expected = wanted[number % len(wanted)]
+    if _layout_key(scenario) != _layout_key(expected):
+        raise RuntimeError(
+            f"environment {env} was dealt {scenario}, but the next layout of the list is scenario "
+            f"{number % len(wanted)} {expected}; the simulator must deal scenarios in list order (PROTOCOL.md 7)"
+        )
+
+
+def _episode(
+    track: _Track, info: dict[str, Any], k: int, truncated: bool, agent: str, coverage_rule: str, max_steps: int
+) -> Episode:
+    return Episode(
+        scenario=int(track.scenario),
+        positions=track.positions,
+        actions=track.actions,
+        collided=bool(info["collided"][k]),
+        success=bool(info["success"][k]),
+        steps=int(info["length"][k]),
+        ret=float(info["return"][k]),
+        truncated=truncated,
+        covered_start=track.covered_start,
+        covered=int(info["covered"][k]),
+        coverable=int(info["coverable"][k]),
+        agent=agent,
+        initial_coverage=coverage_rule,
+        max_steps=max_steps,
+    )
