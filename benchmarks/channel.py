@@ -1,0 +1,90 @@
+"""Suite ``channel``: what Zenoh costs, from its floor (an echo) to real simulator steps.
+
+For each environment count, three things are timed in interleaved loops (so that a burst of
+load on the machine hits all three alike):
+
+- ``echo``: a raw Zenoh query to :mod:`benchmarks.echo` in another process, whose payload is
+  the bytes of a real step reply of that many environments, echoed back unchanged: the floor
+  of any request/reply over Zenoh from Python with that much data;
+- ``remote``: ``RemoteSession.step`` on a real ``python -m sim_server serve`` process through
+  :class:`~protocol.client.SimClient` (encode, query, decode, simulate, encode, reply, decode);
+- ``in_process``: ``CoverageWorld.step`` on the same settings, no transport.
+
+Random actions, 9x9 grids, 5 obstacles, the paper's observation.
+"""
+
+from __future__ import annotations
+
+from contextlib import ExitStack
+from typing import Any
+
+import numpy as np
+
+from benchmarks.core import ENV_COUNTS, make_world, random_actions
+from benchmarks.echo import EchoClient, EchoProcess
+from benchmarks.timing import LoopStats, calibrate, summarise, time_calls
+from protocol.client import SimClient
+from protocol.codec import encode
+from trainer.local_sim import LocalSimulator
+
+OBSTACLES = 5
+KINDS = ("echo", "remote", "in_process")
+
+
+def step_reply_size(num_envs: int, samples: int = 64) -> int:
+    """Median size in bytes of an encoded step reply of ``num_envs`` environments (random actions)."""
+    world = make_world(num_envs, OBSTACLES, seed=1)
+    actions = random_actions(num_envs, samples, seed=1)
+    return int(np.median([len(encode(world.step(a))) for a in actions]))
+
+
+def bench_env_count(
+    num_envs: int, client: SimClient, echo: EchoClient, seconds: float, repeats: int
+) -> dict[str, Any]:
+    """Time echo, remote and in-process steps of ``num_envs`` environments.
+
+    :return: ``{"num_envs", "payload_bytes", "echo", "remote", "in_process", "ratios"}``, each
+        of the three a :func:`~benchmarks.timing.summarise` dict; ``ratios`` holds
+        ``remote_p50_over_echo_p50`` and ``remote_over_in_process_steps`` (steps/s)
+    """
+    actions = random_actions(num_envs, 4096)
+    payload = b"\x00" * step_reply_size(num_envs)
+    session = client.create(num_envs=num_envs, obstacles=OBSTACLES, seed=0)
+    session.reset(seed=0)
+    world = make_world(num_envs, OBSTACLES)
+    calls = {
+        "echo": lambda i: echo.echo(payload),
+        "remote": lambda i: session.step(actions[i % len(actions)]),
+        "in_process": lambda i: world.step(actions[i % len(actions)]),
+    }
+    try:
+        counts = {kind: calibrate(call, seconds) for kind, call in calls.items()}
+        loops: dict[str, list[LoopStats]] = {kind: [] for kind in KINDS}
+        for _ in range(repeats):
+            for kind in KINDS:
+                loops[kind].append(time_calls(calls[kind], counts[kind]))
+    finally:
+        session.close()
+    result: dict[str, Any] = {"num_envs": num_envs, "payload_bytes": len(payload)}
+    result.update({kind: summarise(loops[kind], num_envs) for kind in KINDS})
+    result["ratios"] = {
+        "remote_p50_over_echo_p50": result["remote"]["p50_us"] / result["echo"]["p50_us"],
+        "remote_over_in_process_steps": result["remote"]["steps_per_s"] / result["in_process"]["steps_per_s"],
+    }
+    return result
+
+
+def run(quick: bool = False) -> list[dict[str, Any]]:
+    """Run the ``channel`` suite: start an echo and a simulator process, time every env count.
+
+    :param quick: short loops and fewer repeats (a smoke run, not for the report)
+    :return: one result per environment count
+    """
+    seconds, repeats = (0.05, 2) if quick else (0.4, 7)
+    with ExitStack() as stack:
+        echo_process = stack.enter_context(EchoProcess())
+        simulator = stack.enter_context(LocalSimulator(extra_args=("--log-level", "warning")))
+        echo = EchoClient(echo_process.endpoint, echo_process.sim_id)
+        stack.callback(echo.close)
+        client = stack.enter_context(SimClient(simulator.endpoint, sim_id=simulator.sim_id))
+        return [bench_env_count(n, client, echo, seconds, repeats) for n in ENV_COUNTS]

@@ -1,0 +1,113 @@
+"""The channel's floor: a process whose queryable answers every query with the query's bytes.
+
+``python -m benchmarks.echo --listen tcp/127.0.0.1:PORT --id NAME`` declares a queryable on the
+simulator's own key expression ``covrl/sim/{NAME}/rpc/*`` and replies to each query with its
+payload, unchanged: the same Zenoh path as a real step (one query, one reply, same key shape,
+another process) with no decoding, no simulation and no encoding. It follows the simulator's
+startup contract, printing ``covrl-sim <id> ready on <endpoint>`` once serving, so that
+:class:`~trainer.local_sim.LocalSimulator` can start and stop it; it stops on SIGINT/SIGTERM.
+
+:class:`EchoClient` is the matching client: one declared querier, as
+:class:`~protocol.client.SimClient` uses for its requests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import zenoh
+
+from protocol.keys import rpc_key, rpc_queryable, validate_id
+from protocol.transport import open_zenoh
+from sim_server.cli import StopSignal
+from trainer.local_sim import LocalSimulator
+
+# How long EchoClient waits for the echo's queryable to be reachable.
+CONNECT_TIMEOUT = 10.0
+
+
+def _reply_with_payload(query: zenoh.Query) -> None:
+    """Queryable callback: answer with the request bytes."""
+    query.reply(query.key_expr, query.payload if query.payload is not None else b"")
+
+
+def serve(listen: str, echo_id: str) -> int:
+    """Serve echoes on ``listen`` until SIGINT/SIGTERM.
+
+    :return: the exit code (0)
+    """
+    stop = StopSignal()
+    zsession = open_zenoh(listen=[listen])
+    queryable = zsession.declare_queryable(rpc_queryable(echo_id), _reply_with_payload)
+    print(f"covrl-sim {echo_id} ready on {listen}", flush=True)
+    stop.wait()
+    queryable.undeclare()
+    zsession.close()
+    return 0
+
+
+class EchoProcess(LocalSimulator):
+    """A ``python -m benchmarks.echo`` child process on a free loopback port (a context manager).
+
+    :param echo_id: the id in its key expression (default: ``echo-`` + random hex)
+    """
+
+    def __init__(self, echo_id: str | None = None) -> None:
+        super().__init__(sim_id=echo_id)
+        self.command = [sys.executable, "-m", "benchmarks.echo", "--listen", self.endpoint, "--id", self.sim_id]
+
+
+class EchoClient:
+    """Sends echo requests to an :class:`EchoProcess`, on the key a ``step`` request uses.
+
+    :param endpoint: the echo's endpoint
+    :param echo_id: the echo's id
+    :param timeout: query timeout in seconds
+    :raises TimeoutError: when the echo does not answer within ``CONNECT_TIMEOUT`` seconds
+    """
+
+    def __init__(self, endpoint: str, echo_id: str, timeout: float = 5.0) -> None:
+        self._zenoh = open_zenoh(connect=[endpoint])
+        self._querier = self._zenoh.declare_querier(
+            rpc_key(echo_id, "step"), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
+        )
+        deadline = time.monotonic() + CONNECT_TIMEOUT
+        while self._try_echo(b"ping") != b"ping":
+            if time.monotonic() > deadline:
+                self.close()
+                raise TimeoutError(f"the echo {echo_id} on {endpoint} did not answer in {CONNECT_TIMEOUT:g} s")
+            time.sleep(0.05)
+
+    def _try_echo(self, payload: bytes) -> bytes | None:
+        reply = self._querier.get(payload=payload).recv()
+        return reply.ok.payload.to_bytes() if reply.ok is not None else None
+
+    def echo(self, payload: bytes) -> bytes:
+        """One request/reply round trip; returns the reply bytes.
+
+        :raises RuntimeError: on an err reply (a timeout)
+        """
+        echoed = self._try_echo(payload)
+        if echoed is None:
+            raise RuntimeError("the echo answered with an error (timeout?)")
+        return echoed
+
+    def close(self) -> None:
+        """Undeclare the querier and close Zenoh."""
+        self._querier.undeclare()
+        self._zenoh.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m benchmarks.echo --listen EP --id NAME``."""
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.echo", description=__doc__.splitlines()[0])
+    parser.add_argument("--listen", required=True, metavar="EP", help="endpoint to listen on, e.g. tcp/127.0.0.1:7448")
+    parser.add_argument("--id", required=True, type=lambda s: validate_id(s, "echo id"), help="id in the key expression")
+    args = parser.parse_args(argv)
+    return serve(args.listen, args.id)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

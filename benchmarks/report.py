@@ -1,0 +1,153 @@
+"""Render a benchmark run as Markdown (``BENCHMARKS.md``).
+
+Every number in the tables comes from the results passed in; the only hand-written part is
+the profile section, read from ``benchmarks/PROFILE.md`` and appended verbatim.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+PROFILE_NOTES = Path(__file__).with_name("PROFILE.md")
+
+
+def _int(x: float) -> str:
+    return f"{x:,.0f}"
+
+
+def _us(x: float) -> str:
+    return f"{x:,.0f}" if x >= 100 else f"{x:.1f}"
+
+
+def _ratio(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}x"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    align = [":---"] + ["---:"] * (len(header) - 1)
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(align) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return lines
+
+
+def _machine(results: dict[str, Any]) -> list[str]:
+    machine = results["machine"]
+    packages = ", ".join(f"{name} {version}" for name, version in machine["packages"].items())
+    load = results.get("load_after") or []
+    return [
+        "## Machine",
+        "",
+        f"- CPU: {machine['cpu']}, {machine['cores']} cores ({machine['os']})",
+        f"- Python {machine['python']}; {packages}",
+        f"- Load average (1/5/15 min) before the run: {', '.join(map(str, machine['load']))}; "
+        f"after: {', '.join(map(str, load))}",
+        f"- Command: `{results['command']}` (started {results['started']}, took {results['seconds']:.0f} s)",
+        "",
+    ]
+
+
+def _targets(results: dict[str, Any]) -> list[str]:
+    rows = []
+    for target in results["targets"]:
+        verdict = {True: "met", False: "**missed**", None: "not measured"}[target["met"]]
+        rows.append([target["name"], target["goal"], _ratio(target["value"]), verdict])
+    return ["## Targets", "", *_table(["target", "goal", "measured", ""], rows), ""]
+
+
+def _sim(rows: list[dict[str, Any]]) -> list[str]:
+    body = [
+        [str(r["obstacles"]), str(r["num_envs"]), _int(r["steps_per_s"]), _int(r["steps_per_s"] / r["num_envs"]),
+         _us(r["p50_us"]), _us(r["p99_us"])]
+        for r in rows
+    ]  # fmt: skip
+    return [
+        "## Simulator core (no transport)",
+        "",
+        "`CoverageWorld.step` with random actions, 9x9 grid, paper observation; autoresets included. "
+        f"Medians over {rows[0]['repeats']} loops.",
+        "",
+        *_table(["obstacles", "envs", "env-steps/s", "step calls/s", "step p50 (µs)", "step p99 (µs)"], body),
+        "",
+    ]
+
+
+def _channel(rows: list[dict[str, Any]]) -> list[str]:
+    body = []
+    for r in rows:
+        echo, remote, local = r["echo"], r["remote"], r["in_process"]
+        body.append([
+            str(r["num_envs"]), _int(r["payload_bytes"]),
+            f"{_us(echo['p50_us'])} / {_us(echo['p99_us'])}",
+            f"{_us(remote['p50_us'])} / {_us(remote['p99_us'])}",
+            f"{_us(local['p50_us'])}",
+            _int(remote["steps_per_s"]), _int(local["steps_per_s"]),
+            _ratio(r["ratios"]["remote_p50_over_echo_p50"]), _ratio(r["ratios"]["remote_over_in_process_steps"]),
+        ])  # fmt: skip
+    header = ["envs", "reply bytes", "echo p50 / p99 (µs)", "remote p50 / p99 (µs)", "in-process p50 (µs)",
+              "remote env-steps/s", "in-process env-steps/s", "remote / echo p50", "remote / in-process steps/s"]  # fmt: skip
+    return [
+        "## Channel (Zenoh on loopback, simulator in another process)",
+        "",
+        "One step request per call, 5 obstacles, random actions. *echo*: a raw Zenoh query whose "
+        "payload is a step reply's size, answered with the same bytes by a separate process (the "
+        "floor). *remote*: `RemoteSession.step` on a `python -m sim_server serve` process. "
+        f"*in-process*: `CoverageWorld.step`. The three loops are interleaved; medians over {rows[0]['echo']['repeats']} loops.",
+        "",
+        *_table(header, body),
+        "",
+    ]
+
+
+def _train(rows: list[dict[str, Any]]) -> list[str]:
+    body = []
+    for r in rows:
+        params = r["hyperparams"]
+        body.append([
+            r["setting"], str(r["n_envs"]),
+            f"n_steps {params['n_steps']}, batch {params['batch_size']}, epochs {params['n_epochs']}",
+            _int(r["remote"]["fps"]), _int(r["in_process"]["fps"]), _ratio(r["ratios"]["fps"]),
+            _int(r["remote"]["rollout_fps"]), _int(r["in_process"]["rollout_fps"]), _ratio(r["ratios"]["rollout_fps"]),
+        ])  # fmt: skip
+    header = ["setting", "envs", "PPO", "remote fps", "in-process fps", "ratio",
+              "remote rollout fps", "in-process rollout fps", "ratio"]  # fmt: skip
+    first = rows[0]
+    return [
+        "## PPO training (Stable-Baselines3)",
+        "",
+        "The same `RemoteVecEnv` class, fed by a `SimClient` (remote) or by `CoverageWorld` "
+        "sessions in this process (in-process). *paper*: the paper's PPO hyperparameters "
+        "(`trainer/hyperparams.py`) on one environment; *throughput*: 16 environments, "
+        "`n_steps` 256, `batch_size` 1024, the rest the paper's. 5 obstacles, MLP 64-64, "
+        f"torch on {first['torch_threads']} thread(s). *fps*: timesteps over the whole `learn` "
+        "(rollouts and updates); *rollout fps*: timesteps over the rollout phases only. "
+        f"{first['timesteps'] // first['hyperparams']['n_steps'] // first['n_envs']} rollouts per run, "
+        f"medians over {first['remote']['repeats']} runs, remote and in-process alternating.",
+        "",
+        *_table(header, body),
+        "",
+    ]
+
+
+def render(results: dict[str, Any]) -> str:
+    """The Markdown report of ``results`` (as built by :func:`benchmarks.cli.run_bench`).
+
+    :return: the whole document, ending with a newline
+    """
+    lines = [
+        "# covrl benchmarks",
+        "",
+        f"Generated by `{results['command']}`; do not edit the tables by hand, run the command "
+        "again. Numbers are medians over repeated loops; the machine is shared, see its load below.",
+        "",
+    ]
+    if results.get("quick"):
+        lines += ["**Quick run**: short loops, smoke-test numbers only.", ""]
+    lines += _machine(results) + _targets(results)
+    suites = results["suites"]
+    for name, section in (("sim", _sim), ("channel", _channel), ("train", _train)):
+        if suites.get(name):
+            lines += section(suites[name])
+    if PROFILE_NOTES.exists():
+        lines += [PROFILE_NOTES.read_text().rstrip(), ""]
+    return "\n".join(lines)

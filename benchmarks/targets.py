@@ -1,0 +1,60 @@
+"""The performance targets of issue 6, checked against a run's results (never in tests)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Target:
+    """One target and how a run fared.
+
+    :param name: what is compared
+    :param goal: the bound, in words (e.g. ``"<= 1.5x"``)
+    :param value: the measured ratio (None when the suite did not run)
+    :param met: whether the ratio is within the bound (None when not measured)
+    """
+
+    name: str
+    goal: str
+    value: float | None
+    met: bool | None
+
+
+def _channel_row(results: dict[str, Any], num_envs: int) -> dict[str, Any] | None:
+    return next((r for r in results.get("channel", []) if r["num_envs"] == num_envs), None)
+
+
+def _train_row(results: dict[str, Any], setting: str) -> dict[str, Any] | None:
+    return next((r for r in results.get("train", []) if r["setting"] == setting), None)
+
+
+def _check(name: str, goal: str, value: float | None, at_most: float | None = None, at_least: float | None = None) -> Target:
+    if value is None:
+        return Target(name, goal, None, None)
+    met = (at_most is None or value <= at_most) and (at_least is None or value >= at_least)
+    return Target(name, goal, value, met)
+
+
+def evaluate(suites: dict[str, Any]) -> list[dict[str, Any]]:
+    """Check the targets on the results of the suites that ran.
+
+    :param suites: ``{"sim": [...], "channel": [...], "train": [...]}`` (any subset)
+    :return: one :class:`Target` (as a dict) per target
+    """
+    one = _channel_row(suites, 1)
+    many = _channel_row(suites, 64)
+    targets = [
+        _check("1 env: remote step p50 / raw echo p50", "<= 1.5x",
+               one and one["ratios"]["remote_p50_over_echo_p50"], at_most=1.5),
+        _check("64 envs: remote / in-process env-steps/s", ">= 0.8x",
+               many and many["ratios"]["remote_over_in_process_steps"], at_least=0.8),
+    ]  # fmt: skip
+    for setting in ("paper", "throughput"):
+        row = _train_row(suites, setting)
+        targets.append(
+            _check(f"PPO fps ({setting} setting): remote / in-process", ">= 0.9x",
+                   row and row["ratios"]["fps"], at_least=0.9)  # fmt: skip
+        )
+    return [asdict(target) for target in targets]

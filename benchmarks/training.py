@@ -1,0 +1,130 @@
+"""Suite ``train``: SB3 PPO frames per second, remote simulator versus in-process world.
+
+Both sides use the same :class:`~trainer.vec_env.RemoteVecEnv` class: once with a
+:class:`~protocol.client.SimClient` to a ``python -m sim_server serve`` process, once with
+:class:`~benchmarks.in_process.InProcessClient` (the same :class:`CoverageWorld` code in this
+process). Two settings are measured:
+
+- ``paper``: the paper's PPO hyperparameters (:data:`trainer.hyperparams.PAPER_HYPERPARAMS`:
+  ``n_steps`` 2048, ``batch_size`` 64, 10 epochs, ...) on one environment;
+- ``throughput``: 16 environments, ``n_steps`` 256 (4096 steps per rollout) and
+  ``batch_size`` 1024, the other hyperparameters the paper's.
+
+Torch runs on one thread, as ``covrl train`` does by default. ``fps`` is SB3's: timesteps over
+the whole ``learn`` (rollouts and gradient updates); ``rollout_fps`` counts only the time
+spent collecting rollouts, where the simulator and the transport are.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from contextlib import ExitStack
+from typing import Any
+
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+from benchmarks.in_process import InProcessClient
+from benchmarks.timing import median
+from protocol.client import SimClient
+from trainer.hyperparams import algorithm_class, default_hyperparams
+from trainer.local_sim import LocalSimulator
+from trainer.vec_env import RemoteVecEnv
+
+OBSTACLES = 5
+# name -> (environments, overrides of the paper's PPO hyperparameters)
+SETTINGS: dict[str, tuple[int, dict[str, Any]]] = {
+    "paper": (1, {}),
+    "throughput": (16, {"n_steps": 256, "batch_size": 1024}),
+}
+# A smoke run: tiny rollouts and one epoch, so that the suite finishes in seconds.
+QUICK_OVERRIDES: dict[str, Any] = {"n_steps": 64, "batch_size": 64, "n_epochs": 1}
+
+
+class RolloutTimer(BaseCallback):
+    """Measures the wall time of ``learn`` and of its rollout phases."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rollout_seconds = 0.0
+        self.total_seconds = 0.0
+        self._rollout_start = self._training_start = 0.0
+
+    def _on_training_start(self) -> None:
+        self._training_start = time.perf_counter()
+
+    def _on_rollout_start(self) -> None:
+        self._rollout_start = time.perf_counter()
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.rollout_seconds += time.perf_counter() - self._rollout_start
+
+    def _on_training_end(self) -> None:
+        self.total_seconds = time.perf_counter() - self._training_start
+
+
+def hyperparams_of(setting: str, quick: bool) -> tuple[int, dict[str, Any]]:
+    """The environment count and PPO keyword arguments of ``setting``."""
+    n_envs, overrides = SETTINGS[setting]
+    params = {**default_hyperparams("ppo"), **overrides, **(QUICK_OVERRIDES if quick else {})}
+    return n_envs, params
+
+
+def time_ppo(client: Any, n_envs: int, params: dict[str, Any], rollouts: int) -> dict[str, float]:
+    """Train PPO for ``rollouts`` rollouts on a fresh RemoteVecEnv over ``client``; time it.
+
+    :param client: a :class:`SimClient` or an :class:`InProcessClient`
+    :return: ``{"fps", "rollout_fps"}``
+    """
+    env = RemoteVecEnv(n_envs, client=client, obstacles=OBSTACLES, seed=0)
+    try:
+        model = algorithm_class("ppo")("MlpPolicy", env, seed=0, device="cpu", verbose=0, **params)
+        timer = RolloutTimer()
+        model.learn(total_timesteps=rollouts * params["n_steps"] * n_envs, callback=timer)
+        steps = model.num_timesteps
+    finally:
+        env.close()
+    return {"fps": steps / timer.total_seconds, "rollout_fps": steps / timer.rollout_seconds}
+
+
+def run(quick: bool = False) -> list[dict[str, Any]]:
+    """Run the ``train`` suite: each setting, remote and in-process in alternation.
+
+    :param quick: tiny rollouts, one repeat (a smoke run, not for the report)
+    :return: one result per setting: ``{"setting", "n_envs", "hyperparams", "remote",
+        "in_process", "ratios"}`` (medians over repeats of ``fps`` and ``rollout_fps``)
+    """
+    if "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(1)  # as covrl train does: the simulator needs the other core
+    rollouts, repeats = (1, 1) if quick else (2, 3)
+    results = []
+    with ExitStack() as stack:
+        simulator = stack.enter_context(LocalSimulator(extra_args=("--log-level", "warning")))
+        clients = {"remote": stack.enter_context(SimClient(simulator.endpoint, sim_id=simulator.sim_id)),
+                   "in_process": InProcessClient()}  # fmt: skip
+        time_ppo(clients["in_process"], 1, hyperparams_of("paper", quick=True)[1], 1)  # warm torch up
+        for setting in SETTINGS:
+            n_envs, params = hyperparams_of(setting, quick)
+            runs: dict[str, list[dict[str, float]]] = {kind: [] for kind in clients}
+            for _ in range(repeats):
+                for kind, client in clients.items():
+                    runs[kind].append(time_ppo(client, n_envs, params, rollouts))
+            result: dict[str, Any] = {
+                "setting": setting,
+                "n_envs": n_envs,
+                "timesteps": rollouts * params["n_steps"] * n_envs,
+                "torch_threads": torch.get_num_threads(),
+                "hyperparams": {k: v for k, v in params.items() if k != "policy_kwargs"},
+            }
+            for kind, timings in runs.items():
+                result[kind] = {key: median([t[key] for t in timings]) for key in ("fps", "rollout_fps")}
+                result[kind]["repeats"] = len(timings)
+            result["ratios"] = {
+                key: result["remote"][key] / result["in_process"][key] for key in ("fps", "rollout_fps")
+            }
+            results.append(result)
+    return results
