@@ -265,7 +265,7 @@ def parse_scenario(scenario: Any, width: int, height: int) -> Layout:
         raise ProtocolError(
             "invalid_settings",
             f"a scenario is {scenario.get('width')}x{scenario.get('height')}, the session grid is "
-            f"{width}x{height}; set the width and height settings to the scenarios' size",
+            f"{width}x{height}; give all scenarios one size and width/height that size (or leave them out)",
         )
     start = cell(scenario.get("start"), "start")
     if not isinstance(scenario.get("obstacles"), list):
@@ -373,6 +373,12 @@ def validate_settings(given: dict, max_envs: int) -> dict:
     """Fill in the defaults and check every setting; raise ``invalid_settings`` when one is wrong."""
     settings = dict(DEFAULT_SETTINGS)
     settings.update({key: value for key, value in given.items() if key in DEFAULT_SETTINGS})
+    scenarios = settings["scenarios"]
+    if isinstance(scenarios, list) and scenarios and isinstance(scenarios[0], dict):
+        # Like covrl's simulator: without width/height, the grid is the scenarios' size.
+        for key in ("width", "height"):
+            if key not in given:
+                settings[key] = scenarios[0].get(key)
 
     def integer(key: str, low: int, high: int) -> None:
         if not is_int(settings[key]) or not low <= settings[key] <= high:
@@ -420,16 +426,22 @@ class Session:
         if settings["scenarios"] is not None:
             self.scenarios = [parse_scenario(s, settings["width"], settings["height"])
                               for s in settings["scenarios"]]
-        self.next_scenario = self.num_envs  # env i takes scenario i first; later resets the next ones
-        self.steps = 0
+        self.restart_scenarios()
+        self.steps = 0  # environment steps, for status
         self.created = time.time()
+
+    def restart_scenarios(self) -> None:
+        """Deal the scenario list from the start again: env i takes scenario i at its next reset."""
+        self.first_deal = set(range(self.num_envs))  # environments still to take scenario i
+        self.next_scenario = self.num_envs  # the later resets take the next ones, wrapping around
 
     def new_layout(self, i: int) -> Layout:
         """The layout for the next episode of environment ``i`` (section 7)."""
         if self.scenarios is None:
             s = self.settings
             return random_layout(self.rng, s["width"], s["height"], s["obstacles"], s["completable"])
-        if self.envs[i].layout is None:  # the first reset of environment i takes scenario i
+        if i in self.first_deal:  # the first reset of environment i takes scenario i
+            self.first_deal.discard(i)
             return self.scenarios[i % len(self.scenarios)]
         layout = self.scenarios[self.next_scenario % len(self.scenarios)]
         self.next_scenario += 1
@@ -437,8 +449,9 @@ class Session:
 
     def reset(self, seed: int | None, index: list[int] | None) -> dict:
         """Reset the environments of ``index`` (all when None); the reply of section 4.3."""
-        if seed is not None:
+        if seed is not None:  # same seed, same layouts: random ones and the scenario order
             self.rng = np.random.default_rng(seed)
+            self.restart_scenarios()
         indices = list(range(self.num_envs)) if index is None else index
         for i in indices:
             self.envs[i].reset(self.new_layout(i))
@@ -465,7 +478,7 @@ class Session:
             raise ProtocolError("needs_reset", f"environments {ended} ended: reset index={ended} first")
 
         results = [env.step(int(a)) for env, a in zip(self.envs, actions)]
-        self.steps += 1
+        self.steps += self.num_envs
         reply = {
             "obs": self.observations(self.envs),
             "reward": np.array([reward for reward, _, _ in results], dtype="<f4"),
@@ -542,7 +555,8 @@ class MinimalSimulator:
         }
         self.lock = threading.Lock()  # Zenoh calls back from its own threads: one request at a time
         self.sessions: dict[str, Session] = {}
-        self.closed: dict[str, float] = {}  # closed session id -> when it was closed
+        self.closed: dict[str, str] = {}  # closed session id -> its client
+        self.closed_at: dict[str, float] = {}  # closed session id -> when it was closed
         self.greeted: set[str] = set()  # clients that completed hello
         self.recent_steps: collections.deque[tuple[float, int]] = collections.deque()
         self.operations: dict[str, Callable[[dict], dict]] = {
@@ -592,17 +606,17 @@ class MinimalSimulator:
 
     def forget(self, session_id: str) -> None:
         """Drop a session and remember its id as closed (for an hour)."""
-        del self.sessions[session_id]
         now = time.time()
-        self.closed[session_id] = now
-        for old in [sid for sid, t in self.closed.items() if now - t > CLOSED_MEMORY_SECONDS]:
-            del self.closed[old]
+        self.closed[session_id] = self.sessions.pop(session_id).client
+        self.closed_at[session_id] = now
+        for old in [sid for sid, t in self.closed_at.items() if now - t > CLOSED_MEMORY_SECONDS]:
+            del self.closed[old], self.closed_at[old]
 
     def session_of(self, request: dict) -> Session:
         """The session the request names, if it exists and belongs to the requesting client."""
         client = require_id(request, "client")
         session_id = require(request, "session", str)
-        if session_id in self.closed:
+        if self.closed.get(session_id) == client:  # another client learns nothing: unknown_session
             raise ProtocolError("closed_session", f"session {session_id[:8]}... was closed; create a new one")
         session = self.sessions.get(session_id)
         if session is None or session.client != client:
