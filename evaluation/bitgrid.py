@@ -25,8 +25,9 @@ class BitGrid:
         self.full = (1 << self.size) - 1
         west_column = sum(1 << (y * width) for y in range(height))
         east_column = west_column << (width - 1)
-        self._not_west_column = self.full & ~west_column
-        self._not_east_column = self.full & ~east_column
+        # Masks that drop cells a shift east (resp. west) would wrap onto the next row.
+        self.not_west_column = self.full & ~west_column
+        self.not_east_column = self.full & ~east_column
         # 3x3 window (the cells one sensing step covers) of every cell.
         self.window: tuple[int, ...] = tuple(self.dilate8(1 << cell) for cell in range(self.size))
         # Cell each action leads to from each cell, in action order; None when it leaves the grid.
@@ -52,15 +53,15 @@ class BitGrid:
         """``mask`` plus every cell one move (east, west, north, south) away from it."""
         return (
             mask
-            | ((mask << 1) & self._not_west_column)
-            | ((mask >> 1) & self._not_east_column)
+            | ((mask << 1) & self.not_west_column)
+            | ((mask >> 1) & self.not_east_column)
             | ((mask << self.width) & self.full)
             | (mask >> self.width)
         )
 
     def dilate8(self, mask: int) -> int:
         """``mask`` plus its 8-neighbours: the union of the 3x3 windows of its cells."""
-        mask |= ((mask << 1) & self._not_west_column) | ((mask >> 1) & self._not_east_column)
+        mask |= ((mask << 1) & self.not_west_column) | ((mask >> 1) & self.not_east_column)
         return mask | ((mask << self.width) & self.full) | (mask >> self.width)
 
     @staticmethod

@@ -58,17 +58,27 @@ def nearest_target(
     frontier = reached = 1 << position
     distance = 0
     hit = frontier & useful
-    while not hit:
-        frontier = grid.dilate4(frontier) & passable & ~reached
-        if not frontier:
-            return None
-        reached |= frontier
-        distance += 1
-        hit = frontier & useful
+    if not hit:
+        # Breadth-first search, one move per round, with grid.dilate4 inlined (the hot loop).
+        width, full, not_west, not_east = grid.width, grid.full, grid.not_west_column, grid.not_east_column
+        while not hit:
+            grown = (
+                ((frontier << 1) & not_west) | ((frontier >> 1) & not_east) | ((frontier << width) & full) | (frontier >> width)
+            )
+            frontier = grown & passable & ~reached
+            if not frontier:
+                return None
+            reached |= frontier
+            distance += 1
+            hit = frontier & useful
     if not hit & (hit - 1):  # a single candidate
         return hit.bit_length() - 1, distance
     window = grid.window
-    target = max(grid.cells(hit), key=lambda c: ((window[c] & uncovered).bit_count(), preference[c]))
+    target, best = -1, (-1, 0)
+    for cell in grid.cells(hit):
+        key = ((window[cell] & uncovered).bit_count(), preference[cell])
+        if key > best:
+            target, best = cell, key
     return target, distance
 
 
@@ -81,15 +91,55 @@ def base_policy_cost(
 
     :return: the number of moves until no reachable cell is left uncovered.
     """
-    window = grid.window
-    cost = 0
-    while True:
-        found = nearest_target(grid, position, uncovered, passable, preference)
-        if found is None:
-            return cost
-        position, distance = found
-        cost += distance
-        uncovered &= ~window[position]
+    cost = BasePolicy(grid, preference).cost(position, uncovered, passable)
+    assert cost is not None
+    return cost
+
+
+class BasePolicy:
+    """The nearest-frontier policy with one cell preference, simulated on an optimistic map.
+
+    Simulations are deterministic, so the remaining cost of every state a simulation passes
+    through is remembered (up to ``memo_size`` states): the next decisions, one step further
+    along the same path, mostly find their answers there.
+
+    :param grid: the grid geometry.
+    :param preference: per-cell tie-break score, higher first.
+    :param memo_size: states remembered before the memo is cleared.
+    """
+
+    def __init__(self, grid: BitGrid, preference: Sequence[int], memo_size: int = 200_000) -> None:
+        self.grid = grid
+        self.preference = preference
+        self.memo_size = memo_size
+        self._memo: dict[tuple[int, int, int], int] = {}
+
+    def cost(self, position: int, uncovered: int, passable: int, limit: int | None = None) -> int | None:
+        """Moves to cover ``uncovered`` from ``position`` (whose window is covered), or None above ``limit``."""
+        memo, window = self._memo, self.grid.window
+        path: list[tuple[tuple[int, int, int], int]] = []
+        cost = 0
+        while True:
+            state = (position, uncovered, passable)
+            known = memo.get(state)
+            if known is not None:
+                total = cost + known
+                break
+            path.append((state, cost))
+            found = nearest_target(self.grid, position, uncovered, passable, self.preference)
+            if found is None:
+                total = cost
+                break
+            position, distance = found
+            cost += distance
+            if limit is not None and cost > limit:
+                return None
+            uncovered &= ~window[position]
+        if len(memo) + len(path) > self.memo_size:
+            memo.clear()
+        for state, before in path:
+            memo[state] = total - before
+        return None if limit is not None and total > limit else total
 
 
 def first_move_towards(grid: BitGrid, robot: RobotMap, target: int) -> int:
@@ -145,7 +195,8 @@ class RolloutPlanner:
 
     def __init__(self, grid: BitGrid, preferences: list[Sequence[int]] | None = None) -> None:
         self.grid = grid
-        self.preferences = preferences if preferences is not None else cell_preferences(grid)
+        preferences = preferences if preferences is not None else cell_preferences(grid)
+        self.base_policies = [BasePolicy(grid, preference) for preference in preferences]
 
     def act(self, robot: RobotMap) -> int:
         """The next action for ``robot`` (0 east, 1 west, 2 north, 3 south); never a collision."""
@@ -156,8 +207,16 @@ class RolloutPlanner:
             if cell == robot.position and not grid.window[cell] & uncovered:
                 continue  # a move off the grid that uncovers nothing is a wasted step
             rest = uncovered & ~grid.window[cell]
-            cost = 1 + min(base_policy_cost(grid, cell, rest, passable, p) for p in self.preferences)
-            key = (cost, -(uncovered & grid.window[cell]).bit_count())
+            # Simulations longer than the best found so far are cut short (ties still count).
+            limit = None if best_key is None else best_key[0] - 1
+            shortest = None
+            for policy in self.base_policies:
+                cost = policy.cost(cell, rest, passable, limit)
+                if cost is not None:
+                    shortest = limit = cost
+            if shortest is None:
+                continue
+            key = (1 + shortest, -(uncovered & grid.window[cell]).bit_count())
             if best_key is None or key < best_key:
                 best_action, best_key = action, key
         return best_action if best_action is not None else robot.safe_moves()[0]

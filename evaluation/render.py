@@ -51,7 +51,7 @@ def draw_frame(scenario: Scenario, played: Replay, t: int, cell: int = 32, capti
     :param played: the replay of the episode.
     :param t: the step to draw, 0 .. ``played.steps``.
     :param cell: pixels per cell.
-    :param caption: text of the caption line (the step count is appended).
+    :param caption: start of the caption line (the step and covered counts are appended).
     """
     from PIL import Image, ImageDraw
 
@@ -82,7 +82,7 @@ def draw_frame(scenario: Scenario, played: Replay, t: int, cell: int = 32, capti
     rx, ry = path[-1]
     small = max(2, cell // 4)
     draw.ellipse((rx - small, ry - small, rx + small, ry + small), fill=COLOURS["robot"])
-    text = f"{caption}step {t}/{played.steps} covered {int(covered.sum())}/{played.coverable}"
+    text = f"{caption}step {t}/{played.steps} | covered {int(covered.sum())}/{played.coverable}"
     draw.text((MARGIN, 2), text, fill=COLOURS["text"])
     return image
 
@@ -117,7 +117,7 @@ def render_episode(
         raise ValueError(
             f"the episode's positions do not replay on scenario {episode.scenario}; pass the scenario file it was evaluated on"
         )
-    caption = f"scenario {episode.scenario} {episode.agent + ' ' if episode.agent else ''}"
+    caption = f"scenario {episode.scenario} | " + (f"{episode.agent} | " if episode.agent else "")
     buffer = io.BytesIO()
     if suffix == ".gif":
         frames = [draw_frame(scenario, played, t, cell, caption) for t in range(played.steps + 1)]

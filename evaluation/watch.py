@@ -47,8 +47,9 @@ def format_frame(frame: dict[str, Any], row: int, colour: bool = False) -> str:
     step_text = f"step {int(steps[row])}  " if steps is not None else ""
     done = "  episode ended" if bool(frame["done"][row]) else ""
     header = (
-        f"session {str(frame.get('session', '?'))[:8]}  env {int(frame['index'][row])}  {frame.get('kind', '?')} "
-        f"#{frame.get('seq', '?')}  {step_text}covered {int(frame['covered'][row])}/{int(frame['coverable'][row])}  "
+        f"session {str(frame.get('session', '?'))[:8]}  env {int(frame['index'][row])}  "
+        f"frame {frame.get('seq', '?')} ({frame.get('kind', '?')})  {step_text}"
+        f"covered {int(frame['covered'][row])}/{int(frame['coverable'][row])}  "
         f"reward {float(frame['reward'][row]):+.2f}{done}"
     )
     return "\n".join([header, *lines])
