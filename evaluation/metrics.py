@@ -23,7 +23,7 @@ Definitions (the paper names its columns but does not define them; these are our
   (``initial_coverage="window"``) ``first <= 3`` and this is at least ``ceil(remaining / 3)``;
   with the paper's rule (only the start cell covered) the first step can uncover up to 8 cells,
   which ``ceil(remaining / 3)`` would miss (it says 27 on the open 9 x 9 grid, where search finds
-  25-26; this bound says 25 from an inner start).
+  25-26; this bound says 25 from an inner start). It is at least 1: an episode ends on a step.
 - **steps / lower bound**: per successful episode, its steps divided by its bound; the mean.
 """
 
@@ -71,7 +71,7 @@ def lower_bound(scenario: Scenario, initial_coverage: str = "start") -> int:
 
     :param scenario: the layout.
     :param initial_coverage: ``"start"`` (the paper: only the start cell covered at reset) or ``"window"``.
-    :return: the bound, 0 when nothing is left to cover at the start.
+    :return: the bound; 1 when nothing is left to cover at the start (an episode ends on a step).
     """
     obstacles = scenario.obstacle_grid()
     coverable = coverable_mask(obstacles, scenario.start)
@@ -84,7 +84,7 @@ def lower_bound(scenario: Scenario, initial_coverage: str = "start") -> int:
         covered[y, x] = True
     remaining = int((coverable & ~covered).sum())
     if remaining == 0:
-        return 0
+        return 1
     # The first step lands on the start (a move off the grid) or on a free neighbour.
     landings = [(x, y)] + [
         (x + dx, y + dy)

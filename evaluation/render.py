@@ -112,11 +112,13 @@ def render_episode(
     suffix = out.suffix.lower()
     if suffix not in (".gif", ".png"):
         raise ValueError(f"cannot render to {out}: use a .gif (animation) or .png (strip) file name")
-    played = replay_episode(episode, scenario)
+    hint = f"the episode does not replay on scenario {episode.scenario}; pass the scenario file it was evaluated on"
+    try:
+        played = replay_episode(episode, scenario)
+    except ValueError as exc:
+        raise ValueError(f"{hint} ({exc})") from None
     if played.positions != [tuple(p) for p in episode.positions]:
-        raise ValueError(
-            f"the episode's positions do not replay on scenario {episode.scenario}; pass the scenario file it was evaluated on"
-        )
+        raise ValueError(hint)
     caption = f"scenario {episode.scenario} | " + (f"{episode.agent} | " if episode.agent else "")
     buffer = io.BytesIO()
     if suffix == ".gif":

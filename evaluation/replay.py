@@ -97,7 +97,7 @@ def replay(
         positions=[(x, y)], coverable=int(coverable.sum()), initial_coverage=initial_coverage, max_steps=max_steps
     )
     frames = [covered.copy()]
-    done = bool(covered.sum() == result.coverable)
+    done = False  # even a layout covered at reset takes one step to end (PROTOCOL.md 7)
     for t, action in enumerate(actions):
         if done:
             raise ValueError(f"{len(actions)} actions, but the episode ended after {t} steps")

@@ -64,9 +64,9 @@ def test_lower_bound_counts_only_coverable_cells():
     assert lower_bound(scenario) == 1 + -(-(coverable - 1 - 5) // 3)
 
 
-def test_lower_bound_is_zero_when_nothing_is_left_to_cover():
+def test_lower_bound_is_one_step_when_nothing_or_little_is_left_to_cover():
     tiny = Scenario(2, 2, (0, 0), ((1, 1),))
-    assert lower_bound(tiny, "window") == 0
+    assert lower_bound(tiny, "window") == 1  # covered at reset, but an episode ends on a step
     assert lower_bound(tiny) == 1  # two free neighbours are still uncovered: one step covers them
 
 

@@ -42,6 +42,11 @@ def test_one_step_to_the_centre_of_a_3x3_grid_succeeds_with_the_completion_bonus
     assert played.rewards[0] == pytest.approx(-0.1 + 0.8 + 0.01 + 10.0, abs=1e-5)
 
 
+def test_a_layout_covered_at_reset_ends_on_the_first_step():
+    played = replay(Scenario(2, 2, (0, 0), ((1, 1),)), [EAST], initial_coverage="window")
+    assert played.success and played.steps == 1 and played.positions == [(0, 0), (1, 0)]
+
+
 def test_truncation_at_the_cap():
     played = replay(Scenario(9, 9, (0, 0), ()), [WEST] * 3, max_steps=3)
     assert played.truncated and not played.success and played.steps == 3
