@@ -47,6 +47,7 @@ _MOVES = np.array(MOVES, dtype=np.int32)  # (4, 2) dx, dy per action
 _RAY_OF_ACTION = np.array([RAY_DIRECTIONS.index(move) for move in MOVES])
 # Offsets of a 3x3 window (dy, dx), applied to grids padded by one cell.
 _WINDOW_DY, _WINDOW_DX = (a.ravel() for a in np.mgrid[-1:2, -1:2])
+_RAY_OFFSETS = np.array(RAY_DIRECTIONS)  # (8, 2) dx, dy per ray
 
 
 class CoverageWorld:
@@ -83,6 +84,12 @@ class CoverageWorld:
         self.ended = np.ones(n, dtype=bool)  # no episode running (before the first reset)
         self._free_padded = np.zeros((n, h + 2, w + 2), dtype=bool)
         self._covered_padded = np.zeros((n, h + 2, w + 2), dtype=bool)
+        # Flat views of the padded grids, and the flat offsets of a 3x3 window in them: the
+        # coverage update of a step is then one gather and one scatter for all environments.
+        self._free_flat = self._free_padded.reshape(-1)
+        self._covered_flat = self._covered_padded.reshape(-1)
+        self._window_offsets = _WINDOW_DY * (w + 2) + _WINDOW_DX
+        self._env_cells = np.arange(n) * ((h + 2) * (w + 2))  # flat index of each env's [0, 0]
         self.obstacles = np.zeros((n, h, w), dtype=bool)  # the truth; only frames use it
         self.seen_obstacles = np.zeros((n, h, w), dtype=bool)  # obstacles a ray has met
         self._ray_memory = np.full((n, h, w, 8), -1, dtype=np.int8)  # -1: cell not sensed this episode
@@ -183,30 +190,30 @@ class CoverageWorld:
 
         # Moves: off-grid moves stay put; the rest are swept through pymunk.
         target = self.position + _MOVES[actions]
-        inside = (
-            (target[:, 0] >= 0) & (target[:, 0] < self.settings.width) & (target[:, 1] >= 0) & (target[:, 1] < self.settings.height)
-        )
+        inside = (target[:, 0] < self.settings.width) & (target[:, 1] < self.settings.height) & (target >= 0).all(axis=1)
         collided = np.zeros(n, dtype=bool)
-        for i in np.flatnonzero(inside):
-            x, y = self.position[i]
-            dx, dy = _MOVES[actions[i]]
+        # Python ints for pymunk: arithmetic on NumPy scalars is several times slower.
+        for i, (x, y), (dx, dy) in zip(
+            inside.nonzero()[0].tolist(), self.position[inside].tolist(), _MOVES[actions[inside]].tolist()
+        ):
             collided[i] = self._physics[i].move_blocked(x, y, dx, dy)
-        moves = inside & ~collided
+        moves = (inside & ~collided).nonzero()[0]
         self.position[moves] = target[moves]
-        for i in np.flatnonzero(moves):
-            self._physics[i].place_robot(*self.position[i])
+        for i, (x, y) in zip(moves.tolist(), target[moves].tolist()):
+            self._physics[i].place_robot(x, y)
 
         # Sensing and coverage for every environment that did not collide.
-        safe = np.flatnonzero(~collided)
+        safe = (~collided).nonzero()[0]
         self._sense(safe)
         gained = np.zeros(n, dtype=np.int32)
         if safe.size:
-            ys = self.position[safe, 1, None] + 1 + _WINDOW_DY  # padded coordinates
-            xs = self.position[safe, 0, None] + 1 + _WINDOW_DX
-            env = safe[:, None]
-            fresh = self._free_padded[env, ys, xs] & ~self._covered_padded[env, ys, xs]
-            gained[safe] = fresh.sum(axis=1)
-            self._covered_padded[env, ys, xs] |= self._free_padded[env, ys, xs]
+            # Flat indices of the 3x3 windows in the padded grids, shape (k, 9).
+            centre = self._env_cells[safe] + (self.position[safe, 1] + 1) * (self.settings.width + 2) + self.position[safe, 0] + 1
+            window = centre[:, None] + self._window_offsets
+            free = self._free_flat[window]
+            covered = self._covered_flat[window]
+            gained[safe] = (free > covered).sum(axis=1)  # free and not yet covered
+            self._covered_flat[window] = free | covered
         self.covered += gained
 
         completed = ~collided & (self.covered == self.coverable)
@@ -245,10 +252,13 @@ class CoverageWorld:
                 "wrong_action_count",
                 f"the session has {self.num_envs} environments, the step sent {actions.size} actions; send one per environment",
             )
-        if not np.issubdtype(actions.dtype, np.integer):
+        if actions.dtype.kind not in "iu":  # signed or unsigned integers
             raise ProtocolError("invalid_action", f"actions must be integers, got dtype {actions.dtype}")
-        bad = np.flatnonzero((actions < 0) | (actions >= len(MOVES)))
-        if bad.size:
+        checked = actions.astype(np.int64)
+        # One test for both bounds: a value in 0..3 has no bit outside 0b11 (a negative one has,
+        # and so has an unsigned one too large for int64, which wraps to a negative).
+        if (checked & ~(len(MOVES) - 1)).any():
+            bad = np.flatnonzero((actions < 0) | (actions >= len(MOVES)))
             raise ProtocolError(
                 "invalid_action",
                 f"action {int(actions[bad[0]])} of environment {int(bad[0])} is outside Discrete({len(MOVES)}) (0 east, 1 west, 2 north, 3 south)",
@@ -259,7 +269,7 @@ class CoverageWorld:
                 "needs_reset",
                 f"environment(s) {ended[:8].tolist()} have no running episode; send reset first",
             )
-        return actions.astype(np.int64)
+        return checked
 
     def _sense(self, index: np.ndarray) -> None:
         """Update the ray readings of environments ``index`` at their current cells."""
@@ -267,21 +277,27 @@ class CoverageWorld:
             return
         x, y = self.position[index, 0], self.position[index, 1]
         readings = self._ray_memory[index, y, x]
-        for k in np.flatnonzero(readings[:, 0] < 0):  # first visit of the cell this episode
+        first = (readings[:, 0] < 0).nonzero()[0]  # first visit of the cell this episode
+        if not first.size:
+            self.sensors[index] = readings
+            return  # cells already sensed: their obstacles are already in seen_obstacles
+        for k in first.tolist():
             i = index[k]
             readings[k] = self._ray_memory[i, y[k], x[k]] = self._physics[i].sense()
         self.sensors[index] = readings
         # Remember obstacles the rays met (for memory-based observations and the stream).
-        hit_env, hit_ray = np.nonzero(readings == 1)
+        hit_env, hit_ray = np.nonzero(readings[first] == 1)
         if hit_env.size:
-            directions = np.array(RAY_DIRECTIONS)[hit_ray]
+            hit_env = first[hit_env]
+            directions = _RAY_OFFSETS[hit_ray]
             self.seen_obstacles[index[hit_env], y[hit_env] + directions[:, 1], x[hit_env] + directions[:, 0]] = True
 
     def _info(self, index: np.ndarray) -> dict:
+        # Indexing with an integer array already copies.
         return {
-            "position": self.position[index].copy(),
-            "covered": self.covered[index].copy(),
-            "collided": self.collided[index].copy(),
+            "position": self.position[index],
+            "covered": self.covered[index],
+            "collided": self.collided[index],
             "action_mask": self.action_mask(index),
         }
 
