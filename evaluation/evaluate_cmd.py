@@ -37,7 +37,7 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         "eval",
         help="evaluate policies and built-in agents on a scenario file",
         description="Run one episode per scenario for each --model / --agent (one table row each, in the "
-        "order given) through a simulator, and print success %%, mean steps, coverage %%, redundancy %%, "
+        "order given) through a simulator, and print success %, mean steps, coverage %, redundancy %, "
         "best episode, the lower bound on steps, and the paper's redundancy reading.",
     )
     parser.add_argument("--model", dest="agents", action=_AppendAgent, const="model", metavar="PATH", help="a checkpoint written by covrl train (repeatable)")

@@ -14,8 +14,9 @@ and then the base policy to the end of the coverage, on the optimistic map, with
 several cell preferences; take the move with the shortest simulated coverage (ties: the move
 that uncovers most now, then the first in action order). The simulation is exact on the
 optimistic map because the base policy's path only crosses cells whose windows are already
-covered, so it can jump straight to each target. A rollout never does worse than its base
-policy on a known map, and usually much better.
+covered, so it can jump straight to each target. On a fully known map a rollout is never
+worse than the best of its base policies (each is a fixed feedback rule, so following it from
+the state it leads to gives the rest of its own run), and usually much better.
 """
 
 from __future__ import annotations
@@ -80,20 +81,6 @@ def nearest_target(
         if key > best:
             target, best = cell, key
     return target, distance
-
-
-def base_policy_cost(
-    grid: BitGrid, position: int, uncovered: int, passable: int, preference: Sequence[int]
-) -> int:
-    """Moves the base policy needs to cover ``uncovered`` from ``position`` on an optimistic map.
-
-    The window of ``position`` must already be covered (true after any step).
-
-    :return: the number of moves until no reachable cell is left uncovered.
-    """
-    cost = BasePolicy(grid, preference).cost(position, uncovered, passable)
-    assert cost is not None
-    return cost
 
 
 class BasePolicy:

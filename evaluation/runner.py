@@ -148,15 +148,16 @@ def run_episodes(
         obs, info, final, reset = out["obs"], out["info"], out.get("final"), out.get("reset")
         ended = {} if final is None else {int(i): k for k, i in enumerate(final["index"])}
         for i, track in enumerate(tracks):
+            if track.scenario is None:
+                continue
             track.actions.append(int(actions[i]))
+            # An ended episode's last position is in `final`; `info` already shows the next episode.
             position = final["info"]["position"][ended[i]] if i in ended else info["position"][i]
             track.positions.append((int(position[0]), int(position[1])))
-        for i, k in ended.items():
-            track = tracks[i]
-            if track.scenario is None or results[track.scenario] is not None:
-                continue
-            results[track.scenario] = _episode(track, final["info"], k, bool(out["truncated"][i]), agent.name, coverage_rule, max_steps)
-            finished += 1
+            if i in ended:
+                truncated = bool(out["truncated"][i])
+                results[track.scenario] = _episode(track, final["info"], ended[i], truncated, agent.name, coverage_rule, max_steps)
+                finished += 1
         if reset is not None:
             index = np.asarray(reset["index"], dtype=np.int64)
             counts = np.zeros(len(index), dtype=bool)
