@@ -16,6 +16,7 @@ import re
 import shutil
 import socket
 import subprocess
+import time
 import tomllib
 from pathlib import Path
 
@@ -23,6 +24,7 @@ import pytest
 import yaml
 
 from deploy_helpers import REPO_ROOT, CovrlProcess, child_env, covrl_process, start_router  # noqa: F401  (fixture)
+from protocol.client import SimClient
 
 COMPOSE_FILE = REPO_ROOT / "docker-compose.yml"
 DOCKERFILE = REPO_ROOT / "Dockerfile"
@@ -166,3 +168,47 @@ def test_compose_services_train_together_as_plain_processes(covrl_process, tmp_p
         assert compose.health("trainer").returncode == 0
     finally:
         assert sim.stop() == 0, sim.output()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="covrl train uses one simulator (--sim or the first found): it needs an option to spread its "
+    "environments over every simulator found (RemoteVecEnv(clients=[...]) already can), and the compose "
+    "trainer command must pass it, for `docker compose up --scale sim=N` to use N simulators",
+)
+def test_scaled_simulators_all_get_environments(covrl_process, tmp_path: Path):
+    """``--scale sim=2``: two replicas of the sim service (distinct host names), one trainer."""
+    _, router_endpoint = start_router(covrl_process)
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    paths = {"/opt/covrl": str(REPO_ROOT), "/runs": str(runs), "/tmp/covrl-run": str(tmp_path / "covrl-run")}
+    compose = ComposeAsProcesses(SHORT_RUN, paths, router_endpoint.split("/", 1)[1])
+    replicas = []
+    for n in range(2):
+        # Each replica has its own container host name; a `hostname` first on PATH stands in for it.
+        bin_dir = tmp_path / f"replica-{n}"
+        bin_dir.mkdir()
+        (bin_dir / "hostname").write_text(f"#!/bin/sh\necho replica{n}\n")
+        (bin_dir / "hostname").chmod(0o755)
+        env = compose.environment("sim")
+        env["PATH"] = f"{bin_dir}:{env['PATH']}"
+        replica = CovrlProcess(compose.command("sim"), env=env, name=f"sim replica {n}")
+        replicas.append(replica)
+        replica.wait_line(f"covrl-sim sim-replica{n} ready on ")
+    try:
+        clients = [SimClient(router_endpoint, sim_id=f"sim-replica{n}") for n in range(2)]
+        trainer = compose.start("trainer")
+        used: set[str] = set()
+        try:
+            while trainer.process.poll() is None and len(used) < 2:
+                used |= {c.sim_id for c in clients if c.status()["load"]["sessions"] > 0}
+                time.sleep(0.05)
+            assert len(used) == 2 or trainer.wait(TRAIN_TIMEOUT) == 0, trainer.output()
+        finally:
+            trainer.stop()
+            for client in clients:
+                client.close()
+        assert used == {"sim-replica0", "sim-replica1"}, f"the trainer used only {sorted(used)}"
+    finally:
+        for replica in replicas:
+            replica.stop()

@@ -23,7 +23,6 @@ import pytest
 from conftest import unique_id
 from deploy_helpers import (  # noqa: F401  (fixtures)
     TEST_USERS,
-    CovrlProcess,
     covrl_process,
     module_processes,
     start_router,
