@@ -27,7 +27,9 @@ neighbours are covered.
 Physics: each environment has a pymunk space (:class:`~sim_server.physics.CellPhysics`). Moves
 are checked with a pymunk sweep of the robot's body and the sensors are pymunk ray queries.
 The world is static within an episode, so the eight readings of a cell are queried once per
-episode, the first time the robot stands on it, and remembered until the next reset.
+episode, the first time the robot stands on it, and remembered until the next reset; so is the
+outcome of each move from each cell, swept the first time it is tried. The robot's body is
+placed on its cell when its rays are cast (nothing else reads the body's position).
 """
 
 from __future__ import annotations
@@ -48,6 +50,16 @@ _RAY_OF_ACTION = np.array([RAY_DIRECTIONS.index(move) for move in MOVES])
 # Offsets of a 3x3 window (dy, dx), applied to grids padded by one cell.
 _WINDOW_DY, _WINDOW_DX = (a.ravel() for a in np.mgrid[-1:2, -1:2])
 _RAY_OFFSETS = np.array(RAY_DIRECTIONS)  # (8, 2) dx, dy per ray
+# Outcomes of a move in the per-episode move memory.
+_UNKNOWN, _FREE, _BLOCKED, _OFF_GRID = -1, 0, 1, 2
+
+
+def _fresh_move_memory(width: int, height: int) -> np.ndarray:
+    """The move memory of a new episode, ``(height, width, 4)``: off-grid moves known, the rest unknown."""
+    y, x = np.mgrid[0:height, 0:width]
+    tx, ty = x[..., None] + _MOVES[:, 0], y[..., None] + _MOVES[:, 1]
+    inside = (tx >= 0) & (tx < width) & (ty >= 0) & (ty < height)
+    return np.where(inside, _UNKNOWN, _OFF_GRID).astype(np.int8)
 
 
 class CoverageWorld:
@@ -93,6 +105,8 @@ class CoverageWorld:
         self.obstacles = np.zeros((n, h, w), dtype=bool)  # the truth; only frames use it
         self.seen_obstacles = np.zeros((n, h, w), dtype=bool)  # obstacles a ray has met
         self._ray_memory = np.full((n, h, w, 8), -1, dtype=np.int8)  # -1: cell not sensed this episode
+        self._new_episode_moves = _fresh_move_memory(w, h)
+        self._move_memory = np.empty((n, h, w, 4), dtype=np.int8)  # [env, y, x, action]: _FREE, ...
         self.total_steps = 0
         self.episodes = 0
 
@@ -158,6 +172,7 @@ class CoverageWorld:
         self.coverable[i] = int(coverable_mask(obstacles, scenario.start).sum())
         self._physics[i].load(scenario.obstacles, scenario.start)
         self._ray_memory[i] = -1
+        self._move_memory[i] = self._new_episode_moves
         self.seen_obstacles[i] = False
         self._covered_padded[i] = False
         if self.settings.initial_coverage == "window":
@@ -188,19 +203,17 @@ class CoverageWorld:
         actions = self._check_actions(actions)
         n = self.num_envs
 
-        # Moves: off-grid moves stay put; the rest are swept through pymunk.
-        target = self.position + _MOVES[actions]
-        inside = (target[:, 0] < self.settings.width) & (target[:, 1] < self.settings.height) & (target >= 0).all(axis=1)
-        collided = np.zeros(n, dtype=bool)
+        # Moves: off-grid moves stay put; the rest are swept through pymunk (once per episode).
+        outcome = self._move_memory[self._env_index, self.position[:, 1], self.position[:, 0], actions]
+        unknown = (outcome == _UNKNOWN).nonzero()[0]
         # Python ints for pymunk: arithmetic on NumPy scalars is several times slower.
-        for i, (x, y), (dx, dy) in zip(
-            inside.nonzero()[0].tolist(), self.position[inside].tolist(), _MOVES[actions[inside]].tolist()
-        ):
-            collided[i] = self._physics[i].move_blocked(x, y, dx, dy)
-        moves = (inside & ~collided).nonzero()[0]
-        self.position[moves] = target[moves]
-        for i, (x, y) in zip(moves.tolist(), target[moves].tolist()):
-            self._physics[i].place_robot(x, y)
+        for i, (x, y), a in zip(unknown.tolist(), self.position[unknown].tolist(), actions[unknown].tolist()):
+            dx, dy = MOVES[a]
+            blocked = self._physics[i].move_blocked(x, y, dx, dy)
+            outcome[i] = self._move_memory[i, y, x, a] = _BLOCKED if blocked else _FREE
+        collided = outcome == _BLOCKED
+        moves = (outcome == _FREE).nonzero()[0]
+        self.position[moves] += _MOVES[actions[moves]]
 
         # Sensing and coverage for every environment that did not collide.
         safe = (~collided).nonzero()[0]
@@ -281,9 +294,10 @@ class CoverageWorld:
         if not first.size:
             self.sensors[index] = readings
             return  # cells already sensed: their obstacles are already in seen_obstacles
-        for k in first.tolist():
-            i = index[k]
-            readings[k] = self._ray_memory[i, y[k], x[k]] = self._physics[i].sense()
+        for k, i, cx, cy in zip(first.tolist(), index[first].tolist(), x[first].tolist(), y[first].tolist()):
+            physics = self._physics[i]
+            physics.place_robot(cx, cy)
+            readings[k] = self._ray_memory[i, cy, cx] = physics.sense()
         self.sensors[index] = readings
         # Remember obstacles the rays met (for memory-based observations and the stream).
         hit_env, hit_ray = np.nonzero(readings[first] == 1)
