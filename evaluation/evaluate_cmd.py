@@ -12,7 +12,7 @@ import argparse
 import sys
 from contextlib import ExitStack
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from evaluation.agents import AGENTS, Agent, PolicyAgent, make_agent
 from evaluation.episodes import write_trajectories
@@ -144,7 +144,7 @@ def _run_all(agents: list[Agent], scenarios: list[Scenario], args: argparse.Name
         return evaluations
 
 
-def _progress(name: str, total: int):
+def _progress(name: str, total: int) -> Callable[[int], None] | None:
     """A progress printer on stderr when it is a terminal, else None."""
     if not sys.stderr.isatty():
         return None

@@ -28,11 +28,14 @@ class SessionLike(Protocol):
     num_envs: int
     settings: dict[str, Any]
 
-    def reset(self, seed: int | None = None, index: Sequence[int] | None = None) -> dict: ...
+    def reset(self, seed: int | None = None, index: Sequence[int] | None = None) -> dict:
+        """The ``reset`` reply of PROTOCOL.md 4.3."""
 
-    def step(self, actions: np.ndarray) -> dict: ...
+    def step(self, actions: np.ndarray) -> dict:
+        """The ``step`` reply of PROTOCOL.md 4.4."""
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Close the session."""
 
 
 def session_settings(agent: Agent, scenarios: Sequence[Scenario], num_envs: int = 64, max_steps: int = 500) -> dict[str, Any]:
