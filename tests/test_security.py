@@ -122,6 +122,20 @@ def test_sim_list_through_a_secure_router(secure_router, tls_material: Path, cov
     assert any(line.split()[:1] == [sim_id] for line in listing.stdout_lines), listing.output()
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="covrl train has no --zenoh-config option (SimClient has zenoh_config): a trainer cannot "
+    "use TLS or authentication from the command line, nor the secure Docker Compose set-up",
+)
+def test_covrl_train_through_a_secure_router(secure_router, tls_material: Path, covrl_process, tmp_path: Path):
+    endpoint, sim_id, tmp = secure_router
+    config = client_config(tmp, tls_material, endpoint, "covrl-train")
+    trainer = covrl_process("train", "--zenoh-config", str(config), "--sim", sim_id, "--algo", "ppo", "--steps", "256",
+                            "--n-envs", "2", "--set", "n_steps=64", "--out", str(tmp_path / "run"), ready=None)
+    assert trainer.wait(120) == 0, trainer.output()
+    assert (tmp_path / "run" / "model.zip").is_file()
+
+
 @pytest.mark.parametrize("how", list(REFUSED_CLIENTS))
 def test_unauthorised_client_cannot_reach_the_simulator(secure_router, tls_material: Path, how: str):
     endpoint, sim_id, tmp = secure_router
