@@ -2,12 +2,13 @@
 
 Errors a user can act on (no simulator, protocol version mismatch, simulator lost mid-run,
 invalid arguments) are printed as one line without a traceback, with exit code 2; Ctrl-C
-saves a checkpoint, prints the resume command and exits with 130.
+(or SIGTERM) saves a checkpoint, prints the resume command and exits with 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 
@@ -29,6 +30,10 @@ def _non_negative_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
     return value
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -77,6 +82,8 @@ def main(args: argparse.Namespace) -> int:
     from trainer.local_sim import SimulatorStartError
     from trainer.train import TrainingStopped, UsageError, run_training
 
+    # `kill` / `docker stop` (SIGTERM) stop training like Ctrl-C: checkpoint, resume command.
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         run_training(
             algo=args.algo,

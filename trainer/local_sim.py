@@ -6,8 +6,10 @@ processes talking over Zenoh even on one machine.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import secrets
+import signal
 import socket
 import subprocess
 import sys
@@ -15,6 +17,12 @@ import tempfile
 import time
 from types import TracebackType
 from typing import IO
+
+
+def _terminate_with_parent() -> None:
+    """Run in the child before exec (Linux): deliver SIGTERM to it when the trainer dies, even by SIGKILL."""
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
 
 
 class SimulatorStartError(RuntimeError):
@@ -78,7 +86,14 @@ class LocalSimulator:
         self._stdout = tempfile.TemporaryFile()
         self._stderr = tempfile.TemporaryFile()
         self.process = subprocess.Popen(
-            self.command, stdin=subprocess.DEVNULL, stdout=self._stdout, stderr=self._stderr
+            self.command,
+            stdin=subprocess.DEVNULL,
+            stdout=self._stdout,
+            stderr=self._stderr,
+            # Its own process group: a terminal's Ctrl-C reaches only the trainer, which saves a
+            # checkpoint first and then stops the simulator itself.
+            process_group=0,
+            preexec_fn=_terminate_with_parent if sys.platform.startswith("linux") else None,
         )
         ready = f"covrl-sim {self.sim_id} ready on".encode()
         deadline = time.monotonic() + self.ready_timeout
