@@ -11,7 +11,7 @@ Decoded arrays are zero-copy, **read-only** views on the received bytes
 
 from __future__ import annotations
 
-import math
+import threading
 from typing import Any
 
 import msgpack
@@ -24,21 +24,33 @@ ALLOWED_DTYPES: tuple[str, ...] = (
     "|b1", "|u1", "|i1", "<i2", "<u2", "<i4", "<u4", "<i8", "<u8", "<f4", "<f8",
 )
 _DTYPES: dict[str, np.dtype] = {name: np.dtype(name) for name in ALLOWED_DTYPES}
+# The wire name of each allowed dtype, looked up by dtype (native and "<" forms are equal).
+_WIRE_NAMES: dict[np.dtype, str] = {dtype: name for name, dtype in _DTYPES.items()}
+# One msgpack Packer per thread (the server encodes on several Zenoh threads at once).
+_packers = threading.local()
+
+
+def _to_wire_dtype(obj: np.ndarray) -> tuple[np.ndarray, str]:
+    """An array whose dtype is not an allowed one as such: convert big-endian input, or refuse."""
+    dtype = obj.dtype
+    if dtype.byteorder == ">":  # big-endian input: the wire is little-endian
+        dtype = dtype.newbyteorder("<")
+        obj = obj.astype(dtype)
+    name = dtype.str
+    if name not in _DTYPES:
+        raise TypeError(
+            f"cannot encode an array of dtype {obj.dtype} ({name!r}): the protocol allows "
+            f"{', '.join(ALLOWED_DTYPES)}; convert it first, e.g. a.astype(np.float32)"
+        )
+    return obj, name
 
 
 def _default(obj: Any) -> Any:
     """msgpack hook for the types it does not know: NumPy arrays and scalars."""
     if isinstance(obj, np.ndarray):
-        dtype = obj.dtype
-        if dtype.byteorder == ">":  # big-endian input: the wire is little-endian
-            dtype = dtype.newbyteorder("<")
-            obj = obj.astype(dtype)
-        name = dtype.str
-        if name not in _DTYPES:
-            raise TypeError(
-                f"cannot encode an array of dtype {obj.dtype} ({name!r}): the protocol allows "
-                f"{', '.join(ALLOWED_DTYPES)}; convert it first, e.g. a.astype(np.float32)"
-            )
+        name = _WIRE_NAMES.get(obj.dtype)
+        if name is None:
+            obj, name = _to_wire_dtype(obj)
         if not obj.flags.c_contiguous:
             obj = np.ascontiguousarray(obj)
         # A memoryview is packed as msgpack bin without an extra copy.
@@ -56,7 +68,10 @@ def encode(obj: Any) -> bytes:
     :return: the encoded bytes
     :raises TypeError: for an object or array dtype the protocol cannot carry
     """
-    return msgpack.packb(obj, default=_default, use_bin_type=True)
+    packer = getattr(_packers, "packer", None)
+    if packer is None:  # a Packer resets its buffer after each pack, even one that raised
+        packer = _packers.packer = msgpack.Packer(default=_default, use_bin_type=True)
+    return packer.pack(obj)
 
 
 def _bad_array(obj: dict, reason: str) -> ProtocolError:
@@ -75,18 +90,21 @@ def _object_hook(obj: dict) -> Any:
         raise _bad_array(obj, f"dtype must be one of {', '.join(ALLOWED_DTYPES)}")
     if type(shape) is not list:
         raise _bad_array(obj, "shape must be a list of non-negative integers")
+    count = 1
     for dim in shape:
         if type(dim) is not int or dim < 0:
             raise _bad_array(obj, "shape must be a list of non-negative integers")
+        count *= dim
     if type(data) is not bytes:
         raise _bad_array(obj, "data must be msgpack bin (raw bytes)")
-    expected = math.prod(shape) * dtype.itemsize
+    expected = count * dtype.itemsize
     if len(data) != expected:
         raise _bad_array(
             obj,
             f"data is {len(data)} bytes, shape {shape} of {name} needs exactly {expected}",
         )
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    array = np.frombuffer(data, dtype)
+    return array if len(shape) == 1 else array.reshape(shape)  # frombuffer is already 1-D
 
 
 def decode(data: bytes | bytearray | memoryview) -> Any:
