@@ -18,7 +18,8 @@ class WorldSettings:
 
     :param width: grid cells along x (2..64).
     :param height: grid cells along y (2..64).
-    :param obstacles: obstacles per random layout.
+    :param obstacles: obstacles per random layout, or ``(low, high)``: each layout draws its count
+        uniformly in ``low..high`` (one policy for several densities).
     :param scenarios: explicit layouts instead of random ones, dealt in order.
     :param num_envs: environments stepped together.
     :param seed: seed of the layout generator; None draws fresh entropy.
@@ -32,7 +33,7 @@ class WorldSettings:
 
     width: int = 9
     height: int = 9
-    obstacles: int = 0
+    obstacles: int | tuple[int, int] = 0
     scenarios: tuple[Scenario, ...] | None = None
     num_envs: int = 1
     seed: int | None = None
@@ -78,6 +79,8 @@ class WorldSettings:
             values.setdefault("height", parsed[0].height)
             values["scenarios"] = tuple(parsed)
 
+        if isinstance(values.get("obstacles"), (list, tuple)):
+            values["obstacles"] = tuple(values["obstacles"])
         settings = cls(**values)
         settings._check(max_envs, OBSERVATIONS, REWARDS)
         return settings
@@ -85,7 +88,14 @@ class WorldSettings:
     def _check(self, max_envs: int, observations: dict, rewards: dict) -> None:
         _int_in("width", self.width, MIN_SIZE, MAX_SIZE)
         _int_in("height", self.height, MIN_SIZE, MAX_SIZE)
-        _int_in("obstacles", self.obstacles, 0, self.width * self.height - 2)
+        most = self.width * self.height - 2
+        if isinstance(self.obstacles, tuple):
+            if len(self.obstacles) != 2:
+                raise _invalid(f"obstacles must be an integer or [low, high], got {list(self.obstacles)!r}")
+            _int_in("obstacles low", self.obstacles[0], 0, most)
+            _int_in("obstacles high", self.obstacles[1], self.obstacles[0], most)
+        else:
+            _int_in("obstacles", self.obstacles, 0, most)
         _int_in("num_envs", self.num_envs, 1, max_envs)
         _int_in("max_steps", self.max_steps, 1, MAX_EPISODE_STEPS)
         if self.seed is not None:
@@ -105,9 +115,18 @@ class WorldSettings:
                     f"scenarios[{number}] is {scenario.width}x{scenario.height}, the session is {self.width}x{self.height}"
                 )
 
+    def obstacle_count(self, rng) -> int:
+        """The number of obstacles of the next random layout (drawn from ``rng`` for a range)."""
+        if isinstance(self.obstacles, tuple):
+            low, high = self.obstacles
+            return int(rng.integers(low, high + 1))
+        return self.obstacles
+
     def to_dict(self) -> dict:
         """The settings as a plain map (the ``settings`` echoed by ``create``)."""
         data = asdict(self)
+        if isinstance(self.obstacles, tuple):
+            data["obstacles"] = list(self.obstacles)
         data["scenarios"] = None if self.scenarios is None else [s.to_dict() for s in self.scenarios]
         return data
 

@@ -161,7 +161,7 @@ class CoverageWorld:
             scenario = s.scenarios[self._next_scenario % len(s.scenarios)]
             self._next_scenario += 1
             return scenario
-        return random_layout(self._rng, s.width, s.height, s.obstacles, completable=s.completable)
+        return random_layout(self._rng, s.width, s.height, s.obstacle_count(self._rng), completable=s.completable)
 
     def _start_episode(self, i: int, scenario: Scenario) -> None:
         obstacles = scenario.obstacle_grid()
@@ -238,7 +238,8 @@ class CoverageWorld:
         terminated = collided | completed
         truncated = ~terminated & (self.steps >= self.settings.max_steps)
         self.last_reward[:] = reward  # copies: resets below must not touch the reply's arrays
-        self.last_done[:] = terminated | truncated
+        ended = terminated | truncated
+        self.last_done[:] = ended
 
         reply = {
             "obs": self._observation.build(self, self._env_index),
@@ -249,7 +250,7 @@ class CoverageWorld:
             "final": None,
             "reset": None,
         }
-        done = np.flatnonzero(terminated | truncated)
+        done = ended.nonzero()[0]
         if done.size:
             reply["final"] = self._final(done, reply["obs"][done], completed[done])
             if self.settings.autoreset:

@@ -217,7 +217,7 @@ def test_major_version_mismatch_is_refused(sim: SimProcess, monkeypatch: pytest.
     with pytest.raises(ProtocolError) as info:
         SimClient(sim.endpoint, sim_id=sim.sim_id, discover_timeout=POLL_TIMEOUT)
     assert info.value.code == "version_mismatch"
-    assert "2.0.0" in info.value.message and "1.0.0" in info.value.message
+    assert "2.0.0" in info.value.message and PROTOCOL_VERSION in info.value.message
 
 
 def test_timeout_when_the_simulator_does_not_answer(sim: SimProcess):

@@ -82,8 +82,8 @@ def test_op_from_rpc_key():
 # -- versions --------------------------------------------------------------------------------
 
 def test_protocol_version_and_capabilities():
-    assert PROTOCOL_VERSION == "1.0.0"
-    assert parse_version(PROTOCOL_VERSION) == (1, 0, 0)
+    assert PROTOCOL_VERSION == "1.1.0"
+    assert parse_version(PROTOCOL_VERSION) == (1, 1, 0)
     assert CAPABILITIES == ("autoreset", "scenarios", "seeding", "stream", "action_mask")
 
 

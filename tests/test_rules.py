@@ -239,3 +239,12 @@ def test_autoreset_keeps_the_ending_steps_reward_and_the_return():
     assert out["final"]["info"]["return"][0] == pytest.approx(-10.1)
     assert out["info"]["collided"][0] == False  # noqa: E712 - the new episode's first state
     assert out["final"]["info"]["collided"].tolist() == [True]
+
+
+def test_an_obstacle_range_draws_every_count_in_it():
+    world = CoverageWorld(WorldSettings.from_dict({"obstacles": [0, 3], "num_envs": 64, "seed": 0}))
+    counts = {len(s["obstacles"]) for s in world.reset()["info"]["scenario"]}
+    assert counts == {0, 1, 2, 3}
+    assert world.settings.to_dict()["obstacles"] == [0, 3]
+    with pytest.raises(ProtocolError, match="obstacles high"):
+        WorldSettings.from_dict({"obstacles": [5, 2]})
