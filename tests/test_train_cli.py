@@ -17,6 +17,7 @@ import pytest
 import zenoh
 
 from conftest import REPO_ROOT, free_port, unique_id
+from deploy_helpers import DEPLOY_ZENOH, covrl_process, start_router, start_sim  # noqa: F401  (fixture)
 from protocol.codec import encode
 from protocol.keys import rpc_queryable, sim_token
 from protocol.transport import open_zenoh
@@ -126,6 +127,22 @@ def test_simulator_killed_mid_run_saves_a_checkpoint_and_says_how_to_resume(star
     assert_one_line_error(stderr, f"lost the simulator {sim.sim_id}", "checkpoint saved to", "resume with: covrl train --resume")
     checkpoint = Path(stderr.split("checkpoint saved to ")[1].split(";")[0])
     assert checkpoint.is_file() and read_settings(checkpoint)["num_timesteps"] >= 256
+
+
+def test_all_sims_spreads_the_environments_over_every_simulator_behind_a_router(covrl_process, tmp_path):
+    _, router = start_router(covrl_process)
+    sim_ids = [unique_id("sim"), unique_id("sim")]
+    for sim_id in sim_ids:
+        start_sim(covrl_process, sim_id, "--zenoh-config", str(DEPLOY_ZENOH / "client.json5"), "--connect", router)
+    run = tmp_path / "spread"
+    result = covrl_train(
+        "--algo", "ppo", "--steps", "256", "--n-envs", "3", "--set", "n_steps=64", "n_epochs=1",
+        "--connect", router, "--all-sims", "--out", str(run),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    settings = read_settings(run / "model.zip")
+    assert sorted(sim["id"] for sim in settings["simulators"]) == sorted(sim_ids)
+    assert settings["n_envs"] == 3
 
 
 def test_no_simulator_is_one_clear_line_and_exit_2(tmp_path):

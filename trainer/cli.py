@@ -52,10 +52,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--obstacles", type=_non_negative_int, metavar="K", help="obstacles per layout (default 0)")
     parser.add_argument("--steps", type=_positive_int, metavar="N",
                         help="total environment steps (default: 500000 without obstacles, 40000000 with)")
-    parser.add_argument("--n-envs", type=_positive_int, metavar="N", help="environments stepped together (default 1)")
+    parser.add_argument("--n-envs", type=_positive_int, metavar="N",
+                        help="environments stepped together (default: one per simulator)")
     parser.add_argument("--connect", metavar="ENDPOINT",
                         help="Zenoh endpoint of a running simulator, e.g. tcp/127.0.0.1:7447 (default: start one)")
-    parser.add_argument("--sim", metavar="ID", help="id of the simulator to use (default: the first one found)")
+    parser.add_argument("--sim", metavar="ID", action="append",
+                        help="id of the simulator to use (default: the first one found); repeat it to "
+                        "split the environments over several")
+    parser.add_argument("--all-sims", action="store_true",
+                        help="split the environments over every simulator found at --connect")
     parser.add_argument("--seed", type=int, metavar="S", help="seed of the model and the layouts (default: random)")
     parser.add_argument("--out", metavar="DIR", help="run directory (default runs/<algo>-<K>obs-<timestamp>)")
     parser.add_argument("--resume", metavar="CHECKPOINT", help="continue a run from one of its checkpoints")
@@ -92,6 +97,7 @@ def main(args: argparse.Namespace) -> int:
             n_envs=args.n_envs,
             connect=args.connect,
             sim_id=args.sim,
+            all_sims=args.all_sims,
             seed=args.seed,
             out=args.out,
             resume=args.resume,

@@ -27,8 +27,9 @@ import numpy as np
 import torch
 from stable_baselines3.common.logger import configure
 
-from protocol.client import SimClient
+from protocol.client import SimClient, discover_simulators
 from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost
+from protocol.transport import open_zenoh
 from protocol.version import PROTOCOL_VERSION
 from trainer.callbacks import (
     CheckpointCallback,
@@ -113,7 +114,8 @@ def resume_command(
     steps: int,
     n_envs: int,
     connect: str | None,
-    sim_id: str | None,
+    sim_ids: list[str],
+    all_sims: bool,
     device: str,
     save_every: int | None,
 ) -> str:
@@ -123,13 +125,55 @@ def resume_command(
     parts = ["covrl", "train", "--resume", str(checkpoint), "--steps", str(steps), "--n-envs", str(n_envs)]
     if connect is not None:
         parts += ["--connect", connect]
-    if sim_id is not None:
-        parts += ["--sim", sim_id]
+        for sim_id in sim_ids:
+            parts += ["--sim", sim_id]
+    if all_sims:
+        parts += ["--all-sims"]
     if device != "auto":
         parts += ["--device", device]
     if save_every is not None:
         parts += ["--save-every", str(save_every)]
     return shlex.join(parts)
+
+
+def find_simulators(endpoint: str, timeout: float = 5.0) -> list[str]:
+    """
+    List the simulators alive at ``endpoint`` (a liveliness query), waiting up to ``timeout``
+    seconds for the first one.
+
+    :return: their ids, sorted; empty when none answered.
+    """
+    zsession = open_zenoh(connect=[endpoint])
+    try:
+        deadline = time.monotonic() + timeout
+        while True:
+            found = discover_simulators(zsession, timeout=1.0)
+            if found or time.monotonic() > deadline:
+                return found
+            time.sleep(0.2)
+    finally:
+        zsession.close()
+
+
+def open_clients(endpoint: str, sim_ids: list[str], all_sims: bool = False) -> list[SimClient]:
+    """
+    Connect to the simulators to train on: every one found (``all_sims``), those named in
+    ``sim_ids``, or else the first one found.
+
+    :return: one open client per simulator (the caller closes them).
+    :raises protocol.errors.SimulatorUnreachable: when a simulator is not found.
+    """
+    if all_sims:
+        sim_ids = find_simulators(endpoint) or sim_ids
+    clients: list[SimClient] = []
+    try:
+        for sim_id in sim_ids or [None]:
+            clients.append(SimClient(endpoint, sim_id=sim_id))
+    except BaseException:
+        for client in clients:
+            client.close()
+        raise
+    return clients
 
 
 def run_training(
@@ -138,7 +182,8 @@ def run_training(
     steps: int | None = None,
     n_envs: int | None = None,
     connect: str | None = None,
-    sim_id: str | None = None,
+    sim_id: str | list[str] | None = None,
+    all_sims: bool = False,
     seed: int | None = None,
     out: str | Path | None = None,
     resume: str | Path | None = None,
@@ -157,9 +202,11 @@ def run_training(
     :param obstacles: obstacles per random layout (default 0, the paper's Exp 1).
     :param steps: total environment steps of the run (default: 500k without obstacles, 40M with);
         when resuming, training continues until the model has this many steps.
-    :param n_envs: environments stepped together (default 1, or the checkpoint's).
-    :param connect: Zenoh endpoint of a running simulator; ``None`` starts a local one.
-    :param sim_id: the simulator to use (``None``: the first one found / a fresh local id).
+    :param n_envs: environments stepped together (default: one per simulator, or the checkpoint's).
+    :param connect: Zenoh endpoint of a running simulator (or router); ``None`` starts a local one.
+    :param sim_id: the simulator(s) to use; with several, the environments are split over them
+        (``None``: the first one found / a fresh local id).
+    :param all_sims: spread the environments over every simulator found at ``connect``.
     :param seed: seed of the model and of the layouts (``None``: random).
     :param out: run directory (default ``runs/<algo>-<obstacles>obs-<timestamp>``; the
         checkpoint's run directory when resuming).
@@ -204,12 +251,14 @@ def run_training(
         obstacles = 0 if obstacles is None else obstacles
         env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation=observation or "paper")
         hyperparams = resolve_hyperparams(algo, config, overrides)
-        n_envs = n_envs or 1
         steps = steps or default_steps(obstacles)
         run_dir = Path(out) if out is not None else default_run_dir(algo, obstacles)
         if (run_dir / "settings.json").exists():
             raise UsageError(f"--out {run_dir} already holds a run; resume it with --resume or choose another --out")
-    if steps < 1 or n_envs < 1 or (save_every is not None and save_every < 1):
+    sim_ids = [sim_id] if isinstance(sim_id, str) else list(sim_id or [])
+    if connect is None and len(sim_ids) > 1:
+        raise UsageError("several --sim need --connect: without it one local simulator is started")
+    if steps < 1 or (n_envs is not None and n_envs < 1) or (save_every is not None and save_every < 1):
         raise UsageError("--steps, --n-envs and --save-every must be positive")
     save_every = save_every or default_save_every(steps)
     milestones = paper_milestones(env_kwargs["obstacles"]) if milestones is None else milestones
@@ -217,7 +266,6 @@ def run_training(
         "algo": algo,
         "env": env_kwargs,
         "hyperparams": hyperparams,
-        "n_envs": n_envs,
         "seed": seed,
         "total_steps": steps,
         "save_every": save_every,
@@ -230,19 +278,26 @@ def run_training(
         torch.set_num_threads(1)
 
     with contextlib.ExitStack() as stack:
-        # 2. The simulator: a local child process unless one was named.
-        endpoint, target = connect, sim_id
+        # 2. The simulators: a local child process unless one was named.
+        endpoint, targets = connect, sim_ids
         if connect is None:
-            local = stack.enter_context(LocalSimulator(sim_id=sim_id))
-            endpoint, target = local.endpoint, local.sim_id
+            local = stack.enter_context(LocalSimulator(sim_id=sim_ids[0] if sim_ids else None))
+            endpoint, targets = local.endpoint, [local.sim_id]
             _say(verbose, f"started local simulator {local.sim_id} on {local.endpoint}")
-        client = SimClient(endpoint, sim_id=target)
-        stack.callback(client.close)
+        clients = open_clients(endpoint, targets, all_sims)
+        for client in clients:
+            stack.callback(client.close)
+        n_envs = n_envs or len(clients)
+        if n_envs < len(clients):
+            raise UsageError(f"--n-envs {n_envs} is fewer than the {len(clients)} simulators to use")
 
         # 3. Environments and model.
-        env = RemoteVecEnv(n_envs, client=client, **env_kwargs)
+        env = RemoteVecEnv(n_envs, clients=clients, **env_kwargs)
         stack.callback(env.close)
-        settings["simulator"] = client.hello.get("simulator", {})
+        settings["n_envs"] = n_envs
+        settings["simulators"] = [client.hello.get("simulator", {}) for client in clients]
+        if len(clients) > 1:
+            _say(verbose, f"{n_envs} environments over simulators {', '.join(c.sim_id for c in clients)}")
         cls = algorithm_class(algo)
         if resume is not None:
             model = cls.load(resume, env=env, device=device)
@@ -275,15 +330,16 @@ def run_training(
         except (KeyboardInterrupt, ProtocolError) as exc:
             progress.on_training_end()
             saved = save(step_checkpoint_name(model.num_timesteps))
-            command = resume_command(saved, steps, n_envs, connect, sim_id if connect else None, device, save_every)
+            command = resume_command(saved, steps, n_envs, connect, sim_ids, all_sims, device, save_every)
+            names = ", ".join(c.sim_id for c in clients if c.lost) or ", ".join(c.sim_id for c in clients)
             at = f"at {model.num_timesteps} steps"
             if isinstance(exc, KeyboardInterrupt):
                 reason, what = "interrupted", f"interrupted {at}"
             elif isinstance(exc, (SimulatorLost, RequestTimeout)):
                 cause = "it stopped or crashed" if isinstance(exc, SimulatorLost) else "it stopped answering"
-                reason, what = "lost", f"lost the simulator {client.sim_id} {at} ({cause})"
+                reason, what = "lost", f"lost the simulator {names} {at} ({cause})"
             else:
-                reason, what = "error", f"the simulator {client.sim_id} failed {at}: {exc}"
+                reason, what = "error", f"the simulator {names} failed {at}: {exc}"
             raise TrainingStopped(
                 reason, f"{what}; checkpoint saved to {saved}; resume with: {command}", saved, command
             ) from None
