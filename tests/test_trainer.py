@@ -60,6 +60,23 @@ def test_remote_env_reset_seed_reproduces_the_layout_and_info(sim_server):
         assert {"position", "covered", "collided", "coverable", "scenario"} <= set(step_info)
 
 
+def test_scenarios_give_the_layouts_and_the_grid_size(sim_server):
+    endpoint, sim_id = sim_server
+    scenarios = [
+        {"width": 5, "height": 4, "start": [0, 0], "obstacles": [[2, 2]]},
+        {"width": 5, "height": 4, "start": [4, 3], "obstacles": [[0, 0], [1, 1]]},
+    ]
+    with RemoteCoverageEnv(connect=endpoint, sim_id=sim_id, scenarios=scenarios) as env:
+        layouts = [env.reset()[1]["scenario"] for _ in range(3)]
+    assert layouts == [scenarios[0], scenarios[1], scenarios[0]]
+    vec = RemoteVecEnv(n_envs=2, connect=endpoint, sim_id=sim_id, scenarios=scenarios)
+    try:
+        vec.reset()
+        assert [info["scenario"] for info in vec.reset_infos] == scenarios
+    finally:
+        vec.close()
+
+
 # --- RemoteVecEnv ------------------------------------------------------------------------
 
 

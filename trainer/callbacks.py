@@ -16,13 +16,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 from tqdm import tqdm
 
 
-def paper_milestones(obstacles: int) -> list[int]:
+def paper_milestones(obstacles: int | list[int]) -> list[int]:
     """
-    :param obstacles: obstacles per layout.
+    :param obstacles: obstacles per layout (or a ``[low, high]`` range).
     :return: the step counts at which the paper saved models: 100k, 300k, 500k without
         obstacles (Exp 1), 10M, 20M, 40M with obstacles (Exp 2).
     """
-    return [100_000, 300_000, 500_000] if obstacles == 0 else [10_000_000, 20_000_000, 40_000_000]
+    return [100_000, 300_000, 500_000] if max(np.atleast_1d(obstacles)) == 0 else [10_000_000, 20_000_000, 40_000_000]
 
 
 def steps_label(steps: int) -> str:

@@ -22,14 +22,15 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _non_negative_int(text: str) -> int:
+def _obstacles(text: str) -> int | list[int]:
+    """``K`` or ``LOW-HIGH`` (a count drawn per layout, protocol 1.1)."""
     try:
-        value = int(text)
+        values = [int(part) for part in text.split("-")]
     except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
+        values = []
+    if len(values) not in (1, 2) or min(values) < 0 or values != sorted(values):
+        raise argparse.ArgumentTypeError(f"expected a count K or a range LOW-HIGH, got {text!r}")
+    return values[0] if len(values) == 1 else values
 
 
 def _interrupt(signum: int, frame: object) -> None:
@@ -49,7 +50,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--config/--set). Without --connect a local simulator process is started and stopped.",
     )
     parser.add_argument("--algo", choices=["ppo", "a2c"], help="algorithm (required unless --resume)")
-    parser.add_argument("--obstacles", type=_non_negative_int, metavar="K", help="obstacles per layout (default 0)")
+    parser.add_argument("--obstacles", type=_obstacles, metavar="K",
+                        help="obstacles per layout (default 0), or LOW-HIGH to draw the count per layout")
     parser.add_argument("--steps", type=_positive_int, metavar="N",
                         help="total environment steps (default: 500000 without obstacles, 40000000 with)")
     parser.add_argument("--n-envs", type=_positive_int, metavar="N",

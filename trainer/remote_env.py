@@ -17,8 +17,11 @@ from protocol.errors import ProtocolError
 from trainer.spaces import to_gym_space
 
 
+Obstacles = int | tuple[int, int] | list[int]  # a count, or [low, high] drawn per layout (protocol 1.1)
+
+
 def env_settings(
-    obstacles: int = 5,
+    obstacles: Obstacles = 5,
     seed: int | None = None,
     width: int = 9,
     height: int = 9,
@@ -32,13 +35,17 @@ def env_settings(
     """
     Collect the world settings of PROTOCOL.md 4.2 that the trainer's environments share.
 
+    With ``scenarios``, ``width`` and ``height`` are the scenarios' own (they must all share one size).
+
     :return: a dict usable both as ``create`` settings and as keyword arguments of
         :class:`RemoteCoverageEnv` / :class:`trainer.vec_env.RemoteVecEnv`.
     """
+    if scenarios:
+        width, height = scenarios[0]["width"], scenarios[0]["height"]
     return {
         "width": int(width),
         "height": int(height),
-        "obstacles": int(obstacles),
+        "obstacles": int(obstacles) if np.ndim(obstacles) == 0 else [int(n) for n in obstacles],
         "scenarios": scenarios,
         "seed": None if seed is None else int(seed),
         "max_steps": int(max_steps),
@@ -87,12 +94,13 @@ class RemoteCoverageEnv(gym.Env):
     layout of the current episode); the step that ends an episode adds ``is_success``.
 
     :param connect: Zenoh endpoint(s) to reach the simulator, e.g. ``"tcp/127.0.0.1:7447"``.
-    :param obstacles: obstacles per random layout.
+    :param obstacles: obstacles per random layout, or ``[low, high]`` to draw the count per layout.
     :param seed: seed of the session's layout generator (``None``: fresh entropy).
         ``reset(seed=...)`` re-seeds it.
     :param width: grid width in cells.
     :param height: grid height in cells.
-    :param scenarios: explicit Scenario maps instead of random layouts (PROTOCOL.md section 7).
+    :param scenarios: explicit Scenario maps instead of random layouts (PROTOCOL.md section 7);
+        they set the grid size.
     :param observation: observation preset name.
     :param reward: reward preset name.
     :param max_steps: episode cap; reaching it truncates the episode.
@@ -108,7 +116,7 @@ class RemoteCoverageEnv(gym.Env):
     def __init__(
         self,
         connect: str | list[str] | None = "tcp/127.0.0.1:7447",
-        obstacles: int = 5,
+        obstacles: Obstacles = 5,
         seed: int | None = None,
         width: int = 9,
         height: int = 9,

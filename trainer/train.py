@@ -82,11 +82,11 @@ class TrainResult:
     coverage_rate: float = float("nan")
 
 
-def default_steps(obstacles: int) -> int:
+def default_steps(obstacles: int | list[int]) -> int:
     """
     :return: the paper's training length: 500k steps without obstacles (Exp 1), 40M with (Exp 2).
     """
-    return 500_000 if obstacles == 0 else 40_000_000
+    return 500_000 if max(np.atleast_1d(obstacles)) == 0 else 40_000_000
 
 
 def default_save_every(steps: int) -> int:
@@ -96,12 +96,13 @@ def default_save_every(steps: int) -> int:
     return max(10_000, steps // 20)
 
 
-def default_run_dir(algo: str, obstacles: int, base: str | Path = "runs") -> Path:
+def default_run_dir(algo: str, obstacles: int | list[int], base: str | Path = "runs") -> Path:
     """
     :return: a new directory name ``<base>/<algo>-<obstacles>obs-<YYYYmmdd-HHMMSS>`` (suffixed
-        ``-2``, ``-3``, ... if that name is taken).
+        ``-2``, ``-3``, ... if that name is taken); a range is written ``<low>-<high>``.
     """
-    stem = Path(base) / f"{algo}-{obstacles}obs-{time.strftime('%Y%m%d-%H%M%S')}"
+    count = "-".join(str(n) for n in np.atleast_1d(obstacles))
+    stem = Path(base) / f"{algo}-{count}obs-{time.strftime('%Y%m%d-%H%M%S')}"
     path, n = stem, 1
     while path.exists():
         n += 1
@@ -178,7 +179,7 @@ def open_clients(endpoint: str, sim_ids: list[str], all_sims: bool = False) -> l
 
 def run_training(
     algo: str | None = None,
-    obstacles: int | None = None,
+    obstacles: int | list[int] | None = None,
     steps: int | None = None,
     n_envs: int | None = None,
     connect: str | None = None,
@@ -199,7 +200,8 @@ def run_training(
     Train PPO or A2C on the coverage task (the paper's setup by default) and save the results.
 
     :param algo: ``"ppo"`` or ``"a2c"`` (taken from the checkpoint when resuming).
-    :param obstacles: obstacles per random layout (default 0, the paper's Exp 1).
+    :param obstacles: obstacles per random layout (default 0, the paper's Exp 1), or a
+        ``[low, high]`` range drawn per layout.
     :param steps: total environment steps of the run (default: 500k without obstacles, 40M with);
         when resuming, training continues until the model has this many steps.
     :param n_envs: environments stepped together (default: one per simulator, or the checkpoint's).

@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from protocol.client import RemoteSession, SimClient
 from protocol.errors import ProtocolError
-from trainer.remote_env import env_settings, info_at
+from trainer.remote_env import Obstacles, env_settings, info_at
 from trainer.spaces import to_gym_space
 
 
@@ -46,12 +46,13 @@ class RemoteVecEnv(VecEnv):
 
     :param n_envs: number of environments in total.
     :param connect: Zenoh endpoint(s) of the simulator, when neither ``client`` nor ``clients`` is given.
-    :param obstacles: obstacles per random layout.
+    :param obstacles: obstacles per random layout, or ``[low, high]`` to draw the count per layout.
     :param seed: seed of the layout generators; the session whose first environment is ``g``
         gets ``seed + g`` (``None``: fresh entropy). ``VecEnv.seed()`` re-seeds at the next reset.
     :param width: grid width in cells.
     :param height: grid height in cells.
-    :param scenarios: explicit Scenario maps; environment ``g`` starts with scenario ``g`` (wrapping).
+    :param scenarios: explicit Scenario maps (they set the grid size); environment ``g`` starts
+        with scenario ``g`` (wrapping).
     :param observation: observation preset name.
     :param reward: reward preset name.
     :param max_steps: episode cap; reaching it truncates the episode.
@@ -66,7 +67,7 @@ class RemoteVecEnv(VecEnv):
         self,
         n_envs: int = 1,
         connect: str | list[str] | None = "tcp/127.0.0.1:7447",
-        obstacles: int = 5,
+        obstacles: Obstacles = 5,
         seed: int | None = None,
         width: int = 9,
         height: int = 9,
