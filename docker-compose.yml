@@ -64,6 +64,8 @@ services:
 
   trainer:
     <<: *covrl
+    # --all-sims: the environments are split over every simulator found when training starts
+    # (all replicas of `sim` are healthy by then), so COVRL_N_ENVS must be at least their number.
     # The run directory is /runs/$COVRL_RUN, by default a new <algo>-<timestamp> per start
     # (recorded in /tmp/covrl-run for the health check).
     # COVRL_TRAIN_ARGS adds any other `covrl train` options, e.g. "--set n_steps=256 --seed 1".
@@ -72,7 +74,7 @@ services:
       - -c
       - >-
         run="/runs/$${COVRL_RUN:-$$COVRL_ALGO-$$(date +%Y%m%d-%H%M%S)}" && echo "$$run" >/tmp/covrl-run &&
-        exec covrl train --connect "$$COVRL_CONNECT" --algo "$$COVRL_ALGO"
+        exec covrl train --connect "$$COVRL_CONNECT" --all-sims --algo "$$COVRL_ALGO"
         --obstacles "$$COVRL_OBSTACLES" --steps "$$COVRL_STEPS" --n-envs "$$COVRL_N_ENVS"
         --device cpu --out "$$run" $$COVRL_TRAIN_ARGS
     environment:

@@ -4,7 +4,8 @@
   when one of them is installed; skipped otherwise.
 - The compose services' own commands, health checks and environment run as plain processes on
   loopback: ``covrl router`` stands in for the Zenoh router image, then the ``sim`` service's
-  command, its health check, and the ``trainer`` service's command for a very short run.
+  command, its health check, and the ``trainer`` service's command for a very short run; and
+  two ``sim`` replicas (``--scale sim=2``) that the trainer both uses.
 - The pins agree: the router image has the eclipse-zenoh binding's version, and the Dockerfile
   installs the torch that pyproject.toml pins, as a non-root user.
 """
@@ -170,12 +171,6 @@ def test_compose_services_train_together_as_plain_processes(covrl_process, tmp_p
         assert sim.stop() == 0, sim.output()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="covrl train uses one simulator (--sim or the first found): it needs an option to spread its "
-    "environments over every simulator found (RemoteVecEnv(clients=[...]) already can), and the compose "
-    "trainer command must pass it, for `docker compose up --scale sim=N` to use N simulators",
-)
 def test_scaled_simulators_all_get_environments(covrl_process, tmp_path: Path):
     """``--scale sim=2``: two replicas of the sim service (distinct host names), one trainer."""
     _, router_endpoint = start_router(covrl_process)
