@@ -130,14 +130,16 @@ def test_simulator_killed_mid_run_saves_a_checkpoint_and_says_how_to_resume(star
 
 
 def test_all_sims_spreads_the_environments_over_every_simulator_behind_a_router(covrl_process, tmp_path):
+    """Simulators and trainer in Zenoh client mode (--zenoh-config), reaching each other through a router."""
     _, router = start_router(covrl_process)
+    client_mode = str(DEPLOY_ZENOH / "client.json5")
     sim_ids = [unique_id("sim"), unique_id("sim")]
     for sim_id in sim_ids:
-        start_sim(covrl_process, sim_id, "--zenoh-config", str(DEPLOY_ZENOH / "client.json5"), "--connect", router)
+        start_sim(covrl_process, sim_id, "--zenoh-config", client_mode, "--connect", router)
     run = tmp_path / "spread"
     result = covrl_train(
         "--algo", "ppo", "--steps", "256", "--n-envs", "3", "--set", "n_steps=64", "n_epochs=1",
-        "--connect", router, "--all-sims", "--out", str(run),
+        "--connect", router, "--zenoh-config", client_mode, "--all-sims", "--out", str(run),
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     settings = read_settings(run / "model.zip")

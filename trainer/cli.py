@@ -63,6 +63,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "split the environments over several")
     parser.add_argument("--all-sims", action="store_true",
                         help="split the environments over every simulator found at --connect")
+    parser.add_argument("--zenoh-config", metavar="FILE",
+                        help="Zenoh JSON5 configuration (TLS, authentication, client mode) to reach --connect")
     parser.add_argument("--seed", type=int, metavar="S", help="seed of the model and the layouts (default: random)")
     parser.add_argument("--out", metavar="DIR", help="run directory (default runs/<algo>-<K>obs-<timestamp>)")
     parser.add_argument("--resume", metavar="CHECKPOINT", help="continue a run from one of its checkpoints")
@@ -100,6 +102,7 @@ def main(args: argparse.Namespace) -> int:
             connect=args.connect,
             sim_id=args.sim,
             all_sims=args.all_sims,
+            zenoh_config=args.zenoh_config,
             seed=args.seed,
             out=args.out,
             resume=args.resume,

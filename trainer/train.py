@@ -4,7 +4,8 @@ Read top to bottom, :func:`run_training`:
 
 1. settles the run's settings (fresh: the paper's defaults plus overrides; resumed: the
    settings stored in the checkpoint) and its directory ``runs/<algo>-<k>obs-<timestamp>/``;
-2. starts a :class:`~trainer.local_sim.LocalSimulator` unless ``connect`` names one;
+2. starts a :class:`~trainer.local_sim.LocalSimulator` unless ``connect`` (or a Zenoh
+   configuration file) says where simulators are;
 3. opens a :class:`~trainer.vec_env.RemoteVecEnv` and builds (or loads) the SB3 model;
 4. learns, with checkpoints at the paper's milestones, every ``save_every`` steps and at the
    end; on Ctrl-C or a lost or failing simulator it saves a checkpoint and raises
@@ -117,6 +118,7 @@ def resume_command(
     connect: str | None,
     sim_ids: list[str],
     all_sims: bool,
+    zenoh_config: str | None,
     device: str,
     save_every: int | None,
 ) -> str:
@@ -126,6 +128,9 @@ def resume_command(
     parts = ["covrl", "train", "--resume", str(checkpoint), "--steps", str(steps), "--n-envs", str(n_envs)]
     if connect is not None:
         parts += ["--connect", connect]
+    if zenoh_config is not None:
+        parts += ["--zenoh-config", str(zenoh_config)]
+    if connect is not None or zenoh_config is not None:
         for sim_id in sim_ids:
             parts += ["--sim", sim_id]
     if all_sims:
@@ -137,14 +142,16 @@ def resume_command(
     return shlex.join(parts)
 
 
-def find_simulators(endpoint: str, timeout: float = 5.0) -> list[str]:
+def find_simulators(endpoint: str | None, zenoh_config: str | None = None, timeout: float = 5.0) -> list[str]:
     """
     List the simulators alive at ``endpoint`` (a liveliness query), waiting up to ``timeout``
     seconds for the first one.
 
+    :param endpoint: where to connect (``None``: as ``zenoh_config`` says).
+    :param zenoh_config: optional Zenoh JSON5 configuration file.
     :return: their ids, sorted; empty when none answered.
     """
-    zsession = open_zenoh(connect=[endpoint])
+    zsession = open_zenoh(connect=[endpoint] if endpoint else None, config_file=zenoh_config)
     try:
         deadline = time.monotonic() + timeout
         while True:
@@ -156,20 +163,24 @@ def find_simulators(endpoint: str, timeout: float = 5.0) -> list[str]:
         zsession.close()
 
 
-def open_clients(endpoint: str, sim_ids: list[str], all_sims: bool = False) -> list[SimClient]:
+def open_clients(
+    endpoint: str | None, sim_ids: list[str], all_sims: bool = False, zenoh_config: str | None = None
+) -> list[SimClient]:
     """
     Connect to the simulators to train on: every one found (``all_sims``), those named in
     ``sim_ids``, or else the first one found.
 
+    :param endpoint: where to connect (``None``: as ``zenoh_config`` says).
+    :param zenoh_config: optional Zenoh JSON5 configuration file (TLS, client mode, ...).
     :return: one open client per simulator (the caller closes them).
     :raises protocol.errors.SimulatorUnreachable: when a simulator is not found.
     """
     if all_sims:
-        sim_ids = find_simulators(endpoint) or sim_ids
+        sim_ids = find_simulators(endpoint, zenoh_config) or sim_ids
     clients: list[SimClient] = []
     try:
         for sim_id in sim_ids or [None]:
-            clients.append(SimClient(endpoint, sim_id=sim_id))
+            clients.append(SimClient(endpoint, sim_id=sim_id, zenoh_config=zenoh_config))
     except BaseException:
         for client in clients:
             client.close()
@@ -185,6 +196,7 @@ def run_training(
     connect: str | None = None,
     sim_id: str | list[str] | None = None,
     all_sims: bool = False,
+    zenoh_config: str | None = None,
     seed: int | None = None,
     out: str | Path | None = None,
     resume: str | Path | None = None,
@@ -205,10 +217,13 @@ def run_training(
     :param steps: total environment steps of the run (default: 500k without obstacles, 40M with);
         when resuming, training continues until the model has this many steps.
     :param n_envs: environments stepped together (default: one per simulator, or the checkpoint's).
-    :param connect: Zenoh endpoint of a running simulator (or router); ``None`` starts a local one.
+    :param connect: Zenoh endpoint of a running simulator (or router); ``None`` (and no
+        ``zenoh_config``) starts a local one.
     :param sim_id: the simulator(s) to use; with several, the environments are split over them
         (``None``: the first one found / a fresh local id).
     :param all_sims: spread the environments over every simulator found at ``connect``.
+    :param zenoh_config: Zenoh JSON5 configuration file (TLS, authentication, client mode) for
+        reaching remote simulators; its endpoints are used when ``connect`` is ``None``.
     :param seed: seed of the model and of the layouts (``None``: random).
     :param out: run directory (default ``runs/<algo>-<obstacles>obs-<timestamp>``; the
         checkpoint's run directory when resuming).
@@ -258,7 +273,8 @@ def run_training(
         if (run_dir / "settings.json").exists():
             raise UsageError(f"--out {run_dir} already holds a run; resume it with --resume or choose another --out")
     sim_ids = [sim_id] if isinstance(sim_id, str) else list(sim_id or [])
-    if connect is None and len(sim_ids) > 1:
+    local_sim = connect is None and zenoh_config is None
+    if local_sim and len(sim_ids) > 1:
         raise UsageError("several --sim need --connect: without it one local simulator is started")
     if steps < 1 or (n_envs is not None and n_envs < 1) or (save_every is not None and save_every < 1):
         raise UsageError("--steps, --n-envs and --save-every must be positive")
@@ -282,11 +298,11 @@ def run_training(
     with contextlib.ExitStack() as stack:
         # 2. The simulators: a local child process unless one was named.
         endpoint, targets = connect, sim_ids
-        if connect is None:
+        if local_sim:
             local = stack.enter_context(LocalSimulator(sim_id=sim_ids[0] if sim_ids else None))
             endpoint, targets = local.endpoint, [local.sim_id]
             _say(verbose, f"started local simulator {local.sim_id} on {local.endpoint}")
-        clients = open_clients(endpoint, targets, all_sims)
+        clients = open_clients(endpoint, targets, all_sims, zenoh_config)
         for client in clients:
             stack.callback(client.close)
         n_envs = n_envs or len(clients)
@@ -332,7 +348,9 @@ def run_training(
         except (KeyboardInterrupt, ProtocolError) as exc:
             progress.on_training_end()
             saved = save(step_checkpoint_name(model.num_timesteps))
-            command = resume_command(saved, steps, n_envs, connect, sim_ids, all_sims, device, save_every)
+            command = resume_command(
+                saved, steps, n_envs, connect, sim_ids, all_sims, zenoh_config, device, save_every
+            )
             names = ", ".join(c.sim_id for c in clients if c.lost) or ", ".join(c.sim_id for c in clients)
             at = f"at {model.num_timesteps} steps"
             if isinstance(exc, KeyboardInterrupt):

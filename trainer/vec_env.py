@@ -108,9 +108,15 @@ class RemoteVecEnv(VecEnv):
         if len(self.sessions) > 1:
             self._pool = ThreadPoolExecutor(max_workers=len(self.sessions), thread_name_prefix="covrl-vecenv")
 
+        observation_space = to_gym_space(self.sessions[0].observation_space)
+        action_space = to_gym_space(self.sessions[0].action_space)
+        for sim_client, session in zip(self.clients[1:], self.sessions[1:]):
+            same_obs = to_gym_space(session.observation_space) == observation_space
+            if not same_obs or to_gym_space(session.action_space) != action_space:
+                self.close()
+                raise ValueError(f"simulator {sim_client.sim_id} has other spaces than {self.clients[0].sim_id}")
         self.render_mode = None  # read by VecEnv.__init__ through get_attr
-        first = self.sessions[0]
-        super().__init__(n_envs, to_gym_space(first.observation_space), to_gym_space(first.action_space))
+        super().__init__(n_envs, observation_space, action_space)
         self.scenarios: list[dict[str, Any] | None] = [None] * n_envs  # layout of each env's current episode
         self._actions: np.ndarray | None = None
         self._t_start = time.time()
