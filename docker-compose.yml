@@ -8,6 +8,7 @@
 #
 # Every setting is an environment variable (from the shell or a .env file beside this file),
 # with the default shown after ":-". Runs and checkpoints go to the "runs" volume (/runs).
+# TLS and authentication: add -f deploy/docker-compose.secure.yml (see that file).
 
 x-covrl: &covrl
   image: covrl:${COVRL_TAG:-latest}
@@ -31,8 +32,8 @@ services:
 
   sim:
     <<: *covrl
-    # Zenoh client mode (deploy/zenoh/client.json5): all traffic through the router, no
-    # listener. The id is the container's host name: unique per replica with --scale.
+    # Zenoh client mode (deploy/zenoh/client.json5), like the trainer: all traffic through the
+    # router, no listener. The id is the container's host name: unique per replica with --scale.
     command:
       - sh
       - -c
@@ -74,11 +75,12 @@ services:
       - -c
       - >-
         run="/runs/$${COVRL_RUN:-$$COVRL_ALGO-$$(date +%Y%m%d-%H%M%S)}" && echo "$$run" >/tmp/covrl-run &&
-        exec covrl train --connect "$$COVRL_CONNECT" --all-sims --algo "$$COVRL_ALGO"
+        exec covrl train --zenoh-config "$$COVRL_ZENOH_CONFIG" --connect "$$COVRL_CONNECT" --all-sims --algo "$$COVRL_ALGO"
         --obstacles "$$COVRL_OBSTACLES" --steps "$$COVRL_STEPS" --n-envs "$$COVRL_N_ENVS"
         --device cpu --out "$$run" $$COVRL_TRAIN_ARGS
     environment:
       COVRL_CONNECT: ${COVRL_CONNECT:-tcp/router:7447}
+      COVRL_ZENOH_CONFIG: ${COVRL_ZENOH_CONFIG:-/opt/covrl/deploy/zenoh/client.json5}
       COVRL_ALGO: ${COVRL_ALGO:-ppo}
       COVRL_OBSTACLES: ${COVRL_OBSTACLES:-0}
       COVRL_STEPS: ${COVRL_STEPS:-500000}

@@ -28,6 +28,7 @@ from deploy_helpers import REPO_ROOT, CovrlProcess, child_env, covrl_process, st
 from protocol.client import SimClient
 
 COMPOSE_FILE = REPO_ROOT / "docker-compose.yml"
+SECURE_OVERRIDE = REPO_ROOT / "deploy" / "docker-compose.secure.yml"
 DOCKERFILE = REPO_ROOT / "Dockerfile"
 # A training run short enough for the test suite.
 SHORT_RUN = {"COVRL_STEPS": "2000", "COVRL_N_ENVS": "2", "COVRL_TRAIN_ARGS": "--set n_steps=64 --seed 0", "COVRL_RUN": "compose-run"}
@@ -115,8 +116,8 @@ def test_compose_file_is_valid():
     tool = compose_tool()
     if tool is None:
         pytest.skip("neither `docker compose` nor `docker-compose` is installed")
-    for env in ({}, SHORT_RUN):
-        check = subprocess.run([*tool, "-f", str(COMPOSE_FILE), "config", "-q"], cwd=REPO_ROOT,
+    for files, env in (([COMPOSE_FILE], {}), ([COMPOSE_FILE], SHORT_RUN), ([COMPOSE_FILE, SECURE_OVERRIDE], {})):
+        check = subprocess.run([*tool, *(f"--file={f}" for f in files), "config", "-q"], cwd=REPO_ROOT,
                                env=child_env(env), capture_output=True, text=True)
         assert check.returncode == 0, check.stderr
 

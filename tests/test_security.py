@@ -122,11 +122,6 @@ def test_sim_list_through_a_secure_router(secure_router, tls_material: Path, cov
     assert any(line.split()[:1] == [sim_id] for line in listing.stdout_lines), listing.output()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="covrl train has no --zenoh-config option (SimClient has zenoh_config): a trainer cannot "
-    "use TLS or authentication from the command line, nor the secure Docker Compose set-up",
-)
 def test_covrl_train_through_a_secure_router(secure_router, tls_material: Path, covrl_process, tmp_path: Path):
     endpoint, sim_id, tmp = secure_router
     config = client_config(tmp, tls_material, endpoint, "covrl-train")
