@@ -2,7 +2,7 @@
 
 A benchmark is a function called many times. :func:`time_calls` times each call of one loop;
 :func:`repeat_loops` runs several such loops and summarises each, so that the reports can give
-the median of the per-loop figures (robust to a teammate's test run stealing a core for a
+the median of the per-loop figures (robust to another process stealing a core for a
 second).
 """
 
