@@ -155,6 +155,7 @@ class PolicyAgent(Agent):
         self.initial_coverage = env_settings.get("initial_coverage", "start")
         self.deterministic = deterministic
         self._recurrent = "episode_start" in _parameters(model.predict)
+        self._masked = "action_masks" in _parameters(model.predict)  # sb3-contrib's MaskablePPO
         self._state: Any = None
         self._starts = np.zeros(0, dtype=bool)
 
@@ -169,12 +170,13 @@ class PolicyAgent(Agent):
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         """``model.predict`` on the batch."""
+        kwargs: dict[str, Any] = {"deterministic": self.deterministic}
+        if self._masked and "action_mask" in info:
+            kwargs["action_masks"] = info["action_mask"]
         if self._recurrent:
-            actions, self._state = self.model.predict(
-                obs, state=self._state, episode_start=self._starts, deterministic=self.deterministic
-            )
+            actions, self._state = self.model.predict(obs, state=self._state, episode_start=self._starts, **kwargs)
         else:
-            actions, _ = self.model.predict(obs, deterministic=self.deterministic)
+            actions, _ = self.model.predict(obs, **kwargs)
         self._starts[:] = False
         return np.asarray(actions, dtype=np.int64).reshape(-1)
 

@@ -49,7 +49,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train PPO or A2C on the coverage task with the paper's settings (override with "
         "--config/--set). Without --connect a local simulator process is started and stopped.",
     )
-    parser.add_argument("--algo", choices=["ppo", "a2c"], help="algorithm (required unless --resume)")
+    parser.add_argument(
+        "--algo",
+        choices=["ppo", "a2c", "maskable_ppo"],
+        help="the paper's ppo or a2c, or maskable_ppo (PPO that never picks a move its rays show "
+        "blocked); required unless --resume",
+    )
     parser.add_argument("--obstacles", type=_obstacles, metavar="K",
                         help="obstacles per layout (default 0), or LOW-HIGH to draw the count per layout")
     parser.add_argument("--steps", type=_positive_int, metavar="N",

@@ -46,6 +46,9 @@ PAPER_HYPERPARAMS: dict[str, dict[str, Any]] = {
         "policy_kwargs": PAPER_POLICY_KWARGS,
     },
 }
+# Beyond the paper: PPO that never picks a move its rays show to be blocked (sb3-contrib's
+# MaskablePPO, masks from the simulator's ``action_mask``), with Table 2 as its defaults.
+PAPER_HYPERPARAMS["maskable_ppo"] = copy.deepcopy(PAPER_HYPERPARAMS["ppo"])
 
 # Constructor arguments the trainer sets itself; they are not hyperparameters.
 _RESERVED = {"self", "policy", "env", "tensorboard_log", "verbose", "seed", "device", "_init_setup_model"}
@@ -57,13 +60,14 @@ class HyperparamError(ValueError):
 
 def algorithm_class(algo: str) -> type:
     """
-    :param algo: ``"ppo"`` or ``"a2c"``.
-    :return: the Stable-Baselines3 class of that algorithm.
+    :param algo: ``"ppo"``, ``"a2c"`` or ``"maskable_ppo"``.
+    :return: the Stable-Baselines3 (or sb3-contrib) class of that algorithm.
     :raises HyperparamError: for any other name.
     """
+    from sb3_contrib import MaskablePPO
     from stable_baselines3 import A2C, PPO
 
-    classes = {"ppo": PPO, "a2c": A2C}
+    classes = {"ppo": PPO, "a2c": A2C, "maskable_ppo": MaskablePPO}
     if algo not in classes:
         raise HyperparamError(f"unknown algorithm {algo!r}: choose one of {', '.join(classes)}")
     return classes[algo]

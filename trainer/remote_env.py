@@ -145,6 +145,7 @@ class RemoteCoverageEnv(gym.Env):
         self.action_space = to_gym_space(self.session.action_space)
         self._scenario: dict[str, Any] | None = None
         self._coverable: int | None = None
+        self._mask = np.ones(int(self.action_space.n), dtype=bool)
         self._closed = False
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
@@ -161,6 +162,7 @@ class RemoteCoverageEnv(gym.Env):
         self._scenario = reply["info"]["scenario"][0]
         info = info_at(reply["info"], 0)
         self._coverable = info.get("coverable")
+        self._remember_mask(reply)
         info["scenario"] = copy.deepcopy(self._scenario)
         return self._obs(reply["obs"][0]), info
 
@@ -173,6 +175,7 @@ class RemoteCoverageEnv(gym.Env):
         """
         actions = np.asarray(action, dtype=np.int64).reshape(1)
         reply = self.session.step(actions)
+        self._remember_mask(reply)
         info = info_at(reply["info"], 0)
         info["coverable"] = self._coverable
         info["scenario"] = copy.deepcopy(self._scenario)  # fresh objects on every call (gymnasium's rule)
@@ -186,6 +189,19 @@ class RemoteCoverageEnv(gym.Env):
             bool(reply["truncated"][0]),
             info,
         )
+
+    def action_masks(self) -> np.ndarray:
+        """
+        The moves the robot does not know to be blocked (what sb3-contrib's MaskablePPO asks for).
+
+        :return: bool array ``(4,)``; all true when the simulator sends no ``action_mask``.
+        """
+        return self._mask.copy()
+
+    def _remember_mask(self, reply: dict[str, Any]) -> None:
+        mask = reply["info"].get("action_mask")
+        if mask is not None:
+            self._mask = np.array(mask[0], dtype=bool)
 
     def close(self) -> None:
         """Close the session and, when this environment opened it, the client. Safe to call twice."""

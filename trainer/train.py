@@ -211,7 +211,7 @@ def run_training(
     """
     Train PPO or A2C on the coverage task (the paper's setup by default) and save the results.
 
-    :param algo: ``"ppo"`` or ``"a2c"`` (taken from the checkpoint when resuming).
+    :param algo: ``"ppo"``, ``"a2c"`` or ``"maskable_ppo"`` (taken from the checkpoint when resuming).
     :param obstacles: obstacles per random layout (default 0, the paper's Exp 1), or a
         ``[low, high]`` range drawn per layout.
     :param steps: total environment steps of the run (default: 500k without obstacles, 40M with);
@@ -264,7 +264,7 @@ def run_training(
         run_dir = run_dir_of(resume)
     else:
         if algo is None:
-            raise UsageError("--algo is required (ppo or a2c), unless you --resume a checkpoint")
+            raise UsageError("--algo is required (ppo, a2c or maskable_ppo), unless you --resume a checkpoint")
         obstacles = 0 if obstacles is None else obstacles
         env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation=observation or "paper")
         hyperparams = resolve_hyperparams(algo, config, overrides)

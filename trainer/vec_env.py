@@ -119,6 +119,7 @@ class RemoteVecEnv(VecEnv):
         super().__init__(n_envs, observation_space, action_space)
         self.scenarios: list[dict[str, Any] | None] = [None] * n_envs  # layout of each env's current episode
         self._actions: np.ndarray | None = None
+        self._masks = np.ones((n_envs, int(self.action_space.n)), dtype=bool)
         self._t_start = time.time()
 
     # --- VecEnv API -----------------------------------------------------------------
@@ -143,6 +144,7 @@ class RemoteVecEnv(VecEnv):
                 self.reset_infos[g]["scenario"] = self.scenarios[g]
         self._reset_seeds()
         self._reset_options()
+        self._remember_masks(replies)
         return self._concat([reply["obs"] for reply in replies])
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -184,6 +186,7 @@ class RemoteVecEnv(VecEnv):
             if reply.get("reset") is not None:
                 self._record_reset(offset, reply["reset"], reply["info"])
         self._actions = None
+        self._remember_masks(replies)
         return self._concat([reply["obs"] for reply in replies]), rewards, terminated | truncated, infos
 
     def close(self) -> None:
@@ -211,8 +214,21 @@ class RemoteVecEnv(VecEnv):
         """Remote environments have no Python attributes to set."""
         raise AttributeError(f"cannot set {attr_name!r}: the environments live in the simulator")
 
+    def action_masks(self) -> np.ndarray:
+        """
+        The moves each environment's robot does not know to be blocked, from the last reply.
+
+        :return: bool array ``(n_envs, 4)``; all true when the simulator sends no ``action_mask``.
+        """
+        return self._masks.copy()
+
     def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
-        """Remote environments have no Python methods to call."""
+        """
+        Only ``action_masks`` (what sb3-contrib's MaskablePPO calls) is answered, from the last
+        reply; remote environments have no other Python methods.
+        """
+        if method_name == "action_masks":
+            return [self._masks[i].copy() for i in self._get_indices(indices)]
         raise AttributeError(f"cannot call {method_name!r}: the environments live in the simulator")
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
@@ -236,6 +252,13 @@ class RemoteVecEnv(VecEnv):
         if self._pool is None:
             return [request(session, arg) for session, arg in zip(self.sessions, args)]
         return list(self._pool.map(request, self.sessions, args))
+
+    def _remember_masks(self, replies: list[dict]) -> None:
+        for offset, session, reply in zip(self.offsets, self.sessions, replies):
+            mask = reply["info"].get("action_mask")
+            if mask is not None:
+                index = np.asarray(reply.get("index", np.arange(session.num_envs)), dtype=np.int64)
+                self._masks[offset + index] = mask
 
     def _concat(self, parts: list[np.ndarray]) -> np.ndarray:
         dtype = self.observation_space.dtype
