@@ -2,7 +2,7 @@
 
 Both sides use the same :class:`~trainer.vec_env.RemoteVecEnv` class: once with a
 :class:`~protocol.client.SimClient` to a ``python -m sim_server serve`` process, once with
-:class:`~benchmarks.in_process.InProcessClient` (the same :class:`CoverageWorld` code in this
+:class:`~sim_server.in_process.InProcessClient` (the same :class:`CoverageWorld` code in this
 process). Two settings are measured:
 
 - ``paper``: the paper's PPO hyperparameters (:data:`trainer.hyperparams.PAPER_HYPERPARAMS`:
@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from benchmarks.in_process import InProcessClient
+from sim_server.in_process import InProcessClient
 from benchmarks.timing import median
 from protocol.client import SimClient
 from trainer.hyperparams import algorithm_class, default_hyperparams

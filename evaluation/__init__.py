@@ -11,7 +11,7 @@ Modules (one job each):
   an independent replay of the rules, the results table and CSV.
 - :mod:`evaluation.render`, :mod:`evaluation.plot`, :mod:`evaluation.watch`: episode pictures,
   training curves and the live terminal view.
-- :mod:`evaluation.inprocess`: a session on an in-process world (fast bulk checks).
+- in-process sessions for fast bulk checks: :mod:`sim_server.in_process`.
 - :mod:`evaluation.cli`: ``covrl eval``, ``covrl render``, ``covrl plot``, ``covrl watch``.
 """
 

@@ -20,7 +20,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
-from evaluation.files import write_atomic
+from covrl.files import write_atomic
 
 
 @dataclass

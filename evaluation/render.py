@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from evaluation.episodes import Episode, read_trajectories
-from evaluation.files import write_atomic
+from covrl.files import write_atomic
 from evaluation.replay import Replay, replay_episode
 from sim_server.layouts import Scenario, read_scenarios
 

@@ -23,7 +23,7 @@ from sim_server.layouts import Scenario
 
 
 class SessionLike(Protocol):
-    """What the loop needs from a session: :class:`protocol.client.RemoteSession` or :class:`~evaluation.inprocess.InProcessSession`."""
+    """What the loop needs from a session: :class:`protocol.client.RemoteSession` or :class:`~sim_server.in_process.InProcessSession`."""
 
     num_envs: int
     settings: dict[str, Any]

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Iterable
 
 import numpy as np
+
+from covrl.files import write_atomic
 
 MIN_SIZE = 2
 MAX_SIZE = 64
@@ -56,7 +56,12 @@ class Scenario:
             if not _is_int(value) or not MIN_SIZE <= value <= MAX_SIZE:
                 raise ValueError(f"scenario {name} must be an integer in {MIN_SIZE}..{MAX_SIZE}, got {value!r}")
         start = _cell(data["start"], width, height, "start")
-        obstacles = tuple(_cell(c, width, height, "obstacle") for c in data.get("obstacles", []) or [])
+        cells = data.get("obstacles")
+        if cells is None:
+            cells = []
+        if not isinstance(cells, (list, tuple)):
+            raise ValueError(f"scenario obstacles must be a list of [x, y] cells, got {type(cells).__name__}")
+        obstacles = tuple(_cell(c, width, height, "obstacle") for c in cells)
         if len(set(obstacles)) != len(obstacles):
             raise ValueError("scenario repeats an obstacle cell")
         if start in obstacles:
@@ -204,16 +209,4 @@ def read_scenarios(path: str | os.PathLike) -> list[Scenario]:
 
 def write_scenarios(path: str | os.PathLike, scenarios: Iterable[Scenario]) -> None:
     """Write scenarios as JSON Lines, atomically (a temporary file renamed over ``path``)."""
-    path = Path(path)
-    text = "".join(json.dumps(s.to_dict(), separators=(", ", ": ")) + "\n" for s in scenarios)
-    fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, "".join(json.dumps(s.to_dict(), separators=(", ", ": ")) + "\n" for s in scenarios))

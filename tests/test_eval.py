@@ -15,7 +15,7 @@ import pytest
 from covrl.cli import main
 from evaluation.agents import make_agent
 from evaluation.episodes import read_trajectories
-from evaluation.inprocess import InProcessSession
+from sim_server.in_process import InProcessSession
 from evaluation.metrics import episode_metrics
 from evaluation.replay import replay_episode
 from evaluation.runner import evaluate, run_episodes

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from evaluation.agents import PlannerAgent, make_agent
-from evaluation.inprocess import InProcessSession
+from sim_server.in_process import InProcessSession
 from evaluation.runner import evaluate
 from protocol.client import SimClient
 from sim_server.layouts import Scenario, is_completable, random_layout, read_scenarios

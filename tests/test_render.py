@@ -9,7 +9,7 @@ from PIL import Image
 from covrl.cli import main
 from evaluation.agents import make_agent
 from evaluation.episodes import write_trajectories
-from evaluation.inprocess import InProcessSession
+from sim_server.in_process import InProcessSession
 from evaluation.render import COLOURS, GAP, frame_size, snapshot_steps
 from evaluation.runner import evaluate
 from sim_server.layouts import Scenario, write_scenarios

@@ -16,36 +16,16 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import zipfile
 from pathlib import Path
 from typing import Any
 
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from covrl.files import write_atomic
 from trainer.hyperparams import algorithm_class
 
 SETTINGS_ENTRY = "covrl_settings.json"
-
-
-def write_atomic(path: str | Path, data: bytes) -> Path:
-    """
-    Write ``data`` to ``path`` atomically (temporary file in the same directory, fsync, rename).
-
-    :return: the path written.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
 
 
 def save_checkpoint(model: BaseAlgorithm, path: str | Path, settings: dict[str, Any]) -> Path:

@@ -39,7 +39,8 @@ from trainer.callbacks import (
     paper_milestones,
     step_checkpoint_name,
 )
-from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint, write_atomic
+from covrl.files import write_atomic
+from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint
 from trainer.hyperparams import algorithm_class, resolve_hyperparams
 from trainer.local_sim import LocalSimulator
 from trainer.remote_env import env_settings

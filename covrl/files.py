@@ -1,6 +1,7 @@
-"""Atomic file output: write a temporary file beside the target, then rename it over the target.
+"""Atomic file output, shared by every package that writes files.
 
-A reader never sees a half-written file, and a crash leaves the old file (or none) in place.
+The data goes to a temporary file beside the target, is flushed to disk, then renamed over the
+target: a reader never sees a half-written file, and a crash leaves the old file (or none).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from pathlib import Path
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> Path:
     """Write ``data`` (bytes, or text as UTF-8) to ``path`` atomically; parent directories are created.
 
+    The file gets the usual permissions (``0666`` less the umask), not ``mkstemp``'s ``0600``.
+
     :return: the path written.
     """
     path = Path(path)
@@ -22,6 +25,11 @@ def write_atomic(path: str | os.PathLike, data: bytes | str) -> Path:
     try:
         with os.fdopen(fd, "wb") as handle:
             handle.write(payload)
+            handle.flush()
+            os.fsync(handle.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
