@@ -5,6 +5,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 DEMO_STEPS ?= 100000
+DEMO_RUN := runs/demo-$(shell date +%Y%m%d-%H%M%S)
 
 .PHONY: install demo test bench clean
 
@@ -18,14 +19,14 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: install
-	$(BIN)/covrl train --algo ppo --obstacles 0 --steps $(DEMO_STEPS) --out runs/demo
-	$(BIN)/covrl eval --model runs/demo/model.zip --scenarios scenarios/open-100.jsonl
+	$(BIN)/covrl train --algo ppo --obstacles 0 --steps $(DEMO_STEPS) --out $(DEMO_RUN)
+	$(BIN)/covrl eval --model $(DEMO_RUN)/model.zip --scenarios scenarios/open-100.jsonl
 
 test: install
 	$(BIN)/python -m pytest
 
 bench: install
-	$(BIN)/covrl bench all
+	$(BIN)/covrl bench all --out BENCHMARKS.md
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
