@@ -91,7 +91,7 @@ class WorldSettings:
         most = self.width * self.height - 2
         if isinstance(self.obstacles, tuple):
             if len(self.obstacles) != 2:
-                raise _invalid(f"obstacles must be an integer or [low, high], got {list(self.obstacles)!r}")
+                raise _invalid(f"obstacles must be an integer or [low, high], got {list(self.obstacles)!r:.60}")
             _int_in("obstacles low", self.obstacles[0], 0, most)
             _int_in("obstacles high", self.obstacles[1], self.obstacles[0], most)
         else:
@@ -102,13 +102,22 @@ class WorldSettings:
             _int_in("seed", self.seed, 0, MAX_SEED)
         for name in ("autoreset", "completable"):
             if not isinstance(getattr(self, name), bool):
-                raise _invalid(f"{name} must be true or false, got {getattr(self, name)!r}")
-        if self.observation not in observations:
-            raise _invalid(f"unknown observation preset {self.observation!r}; known: {', '.join(observations)}")
-        if self.reward not in rewards:
-            raise _invalid(f"unknown reward preset {self.reward!r}; known: {', '.join(rewards)}")
-        if self.initial_coverage not in INITIAL_COVERAGE:
-            raise _invalid(f"initial_coverage must be one of {', '.join(INITIAL_COVERAGE)}, got {self.initial_coverage!r}")
+                raise _invalid(f"{name} must be true or false, got {getattr(self, name)!r:.60}")
+        # Names are checked to be strings before any lookup: a list or map from the wire is
+        # unhashable (a dict lookup would raise TypeError), an Array has no truth value.
+        if not isinstance(self.observation, str) or self.observation not in observations:
+            raise _invalid(
+                f"observation must be the name of an observation preset, one of {', '.join(observations)}; "
+                f"got {_shown(self.observation)}"
+            )
+        if not isinstance(self.reward, str) or self.reward not in rewards:
+            raise _invalid(
+                f"reward must be the name of a reward preset, one of {', '.join(rewards)}; got {_shown(self.reward)}"
+            )
+        if not isinstance(self.initial_coverage, str) or self.initial_coverage not in INITIAL_COVERAGE:
+            raise _invalid(
+                f"initial_coverage must be one of {', '.join(INITIAL_COVERAGE)}, got {_shown(self.initial_coverage)}"
+            )
         for number, scenario in enumerate(self.scenarios or ()):
             if (scenario.width, scenario.height) != (self.width, self.height):
                 raise _invalid(
@@ -135,6 +144,13 @@ def _invalid(message: str) -> ProtocolError:
     return ProtocolError("invalid_settings", message)
 
 
+def _shown(value: object) -> str:
+    """``value`` for an error message: a string quoted, anything else by type and (short) repr."""
+    if isinstance(value, str):
+        return repr(value)
+    return f"{type(value).__name__} {value!r:.60}"
+
+
 def _int_in(name: str, value: object, low: int, high: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise _invalid(f"{name} must be an integer in {low}..{high}, got {value!r}")
+        raise _invalid(f"{name} must be an integer in {low}..{high}, got {value!r:.60}")

@@ -265,15 +265,15 @@ def fuzz_client(sim_server: tuple[str, str]):
         yield client
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="sim_server/settings.py looks presets up with `in` on a dict: a list or map as preset name "
-    "raises TypeError (unhashable) and the reply is internal; it needs a str check giving invalid_settings",
+@pytest.mark.parametrize(
+    "settings",
+    [{"reward": [1]}, {"observation": {}}, {"initial_coverage": [0, 1]}],
+    ids=["reward-list", "observation-map", "initial_coverage-list"],
 )
-@pytest.mark.parametrize("settings", [{"reward": [1]}, {"observation": {}}], ids=["reward-list", "observation-map"])
 def test_a_preset_that_is_not_a_string_is_invalid_settings(fuzz_client, settings: dict):
     reply = fuzz_client.request("create", {"client": fuzz_client.client_id, "settings": settings})
     assert reply.code == "invalid_settings", reply.value
+    assert next(iter(settings)) in reply.value["message"], reply.value
 
 
 @pytest.mark.xfail(

@@ -189,6 +189,16 @@ def test_scenarios_are_dealt_in_order_and_wrap():
         ({"scenarios": [{"width": 9, "height": 9, "start": [9, 0]}]}, "outside"),
         ({"scenarios": [{"width": 9, "height": 9, "start": [0, 0], "obstacles": [[0, 0]]}]}, "start"),
         ({"width": 5, "scenarios": [{"width": 9, "height": 9, "start": [0, 0]}]}, "session is 5x9"),
+        # Values of the wrong kind: unhashable names, Arrays, a non-list obstacle list.
+        ({"reward": [1]}, "reward"),
+        ({"observation": {}}, "observation"),
+        ({"observation": np.zeros(3, np.int32)}, "observation"),
+        ({"initial_coverage": np.zeros(3, np.int32)}, "initial_coverage"),
+        ({"initial_coverage": ["start"]}, "initial_coverage"),
+        ({"completable": np.zeros(2, bool)}, "completable"),
+        ({"scenarios": [{"width": 9, "height": 9, "start": [0, 0], "obstacles": 3}]}, "scenarios[0]: scenario obstacles"),
+        ({"scenarios": [{"width": 9, "height": 9, "start": [0, 0]}, [1]]}, "scenarios[1]"),
+        ({"obstacles": [[1], 2]}, "obstacles low"),
     ],
 )
 def test_invalid_settings_name_the_problem(settings, fragment):
