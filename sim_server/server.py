@@ -328,12 +328,11 @@ class SimServer:
         if "actions" not in request:
             raise ProtocolError("bad_request", "step request is missing field 'actions' (an integer Array of num_envs actions)")
         actions = request["actions"]
-        if isinstance(actions, list):
-            actions = np.asarray(actions)
-        if not isinstance(actions, np.ndarray):
+        if not isinstance(actions, (list, np.ndarray)):
             raise ProtocolError(
                 "bad_request", f"step field 'actions' must be an integer Array, got {type(actions).__name__}"
             )
+        # A list is turned into an array by the world, which refuses a ragged one (invalid_action).
         with session.lock:
             _check_open(session)
             reply = session.world.step(actions)

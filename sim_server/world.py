@@ -62,6 +62,20 @@ def _fresh_move_memory(width: int, height: int) -> np.ndarray:
     return np.where(inside, _UNKNOWN, _OFF_GRID).astype(np.int8)
 
 
+def _as_array(value: object, code: str, what: str) -> np.ndarray:
+    """``value`` (a list from the wire, or already an Array) as a NumPy array.
+
+    :raises ProtocolError: ``code`` with message ``what`` when ``value`` is a ragged or nested list
+        NumPy cannot turn into an array.
+    """
+    if isinstance(value, np.ndarray):
+        return value
+    try:
+        return np.asarray(value)
+    except (ValueError, TypeError, OverflowError):
+        raise ProtocolError(code, f"{what}; got a ragged or nested list {value!r:.60}") from None
+
+
 class CoverageWorld:
     """N independent environments of the coverage world, reset and stepped in batches.
 
@@ -146,12 +160,12 @@ class CoverageWorld:
     def _check_index(self, index: list[int] | np.ndarray | None) -> np.ndarray:
         if index is None:
             return self._env_index.copy()
-        index = np.asarray(index)
+        index = _as_array(index, "bad_request", "reset field 'index' must be null or a flat list of environment numbers")
         if index.ndim != 1 or index.size == 0 or not np.issubdtype(index.dtype, np.integer):
-            raise ProtocolError("bad_request", "reset index must be a non-empty list of environment numbers")
+            raise ProtocolError("bad_request", "reset field 'index' must be null or a non-empty flat list of environment numbers")
         if index.min() < 0 or index.max() >= self.num_envs or len(np.unique(index)) != len(index):
             raise ProtocolError(
-                "bad_request", f"reset index must list distinct environments in 0..{self.num_envs - 1}"
+                "bad_request", f"reset field 'index' must list distinct environments in 0..{self.num_envs - 1}"
             )
         return index.astype(np.int64)
 
@@ -260,14 +274,20 @@ class CoverageWorld:
         return reply
 
     def _check_actions(self, actions: object) -> np.ndarray:
-        actions = np.asarray(actions)
-        if actions.ndim != 1 or actions.shape[0] != self.num_envs:
+        actions = _as_array(actions, "invalid_action", "step field 'actions' must be a flat list or Array of integers")
+        if actions.ndim != 1:
+            raise ProtocolError(
+                "wrong_action_count",
+                f"step field 'actions' must be one-dimensional, one action per environment ({self.num_envs}); "
+                f"got shape {list(actions.shape)}",
+            )
+        if actions.shape[0] != self.num_envs:
             raise ProtocolError(
                 "wrong_action_count",
                 f"the session has {self.num_envs} environments, the step sent {actions.size} actions; send one per environment",
             )
         if actions.dtype.kind not in "iu":  # signed or unsigned integers
-            raise ProtocolError("invalid_action", f"actions must be integers, got dtype {actions.dtype}")
+            raise ProtocolError("invalid_action", f"step field 'actions' must hold integers, got dtype {actions.dtype}")
         checked = actions.astype(np.int64)
         # One test for both bounds: a value in 0..3 has no bit outside 0b11 (a negative one has,
         # and so has an unsigned one too large for int64, which wraps to a negative).

@@ -249,8 +249,8 @@ def test_simulator_still_serves_after_the_fuzzing(target: Target):
 
 # ---------------------------------------------------------------------- what fuzzing found
 #
-# Requests that random fuzzing turned into ``internal`` errors (simulator bugs). Each should
-# get a client error; they are expected failures until the simulator is fixed.
+# Requests that random fuzzing once turned into ``internal`` errors (simulator bugs, now fixed).
+# Each must get a client error naming the offending field.
 
 
 @pytest.fixture
@@ -276,14 +276,13 @@ def test_a_preset_that_is_not_a_string_is_invalid_settings(fuzz_client, settings
     assert next(iter(settings)) in reply.value["message"], reply.value
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="sim_server/server.py turns list actions and index into arrays with np.asarray, which raises "
-    "ValueError on a ragged list, and the reply is internal; it needs bad_request (or invalid_action)",
-)
-@pytest.mark.parametrize("op, field", [("step", "actions"), ("reset", "index")])
-def test_a_ragged_list_is_a_client_error(fuzz_client, op: str, field: str):
+@pytest.mark.parametrize("ragged", [[[0], 1], [0, [0, [0]]]], ids=["list-first", "list-nested"])
+@pytest.mark.parametrize("op, field, code", [("step", "actions", "invalid_action"), ("reset", "index", "bad_request")])
+def test_a_ragged_list_is_a_client_error(fuzz_client, op: str, field: str, code: str, ragged: list):
     request = {"client": fuzz_client.client_id, "session": fuzz_client.session, "seed": None, "index": None, "actions": [0, 0]}
-    request[field] = [[0], 1]
+    request[field] = ragged
     reply = fuzz_client.request(op, request)
-    assert not reply.ok and reply.code in ("bad_request", "invalid_action"), reply.value
+    assert not reply.ok and reply.code == code, reply.value
+    assert f"'{field}'" in reply.value["message"], reply.value
+    # The session is untouched and still usable.
+    assert fuzz_client.request("step", {**request, "actions": [0, 0]}).ok

@@ -141,7 +141,20 @@ def test_wrong_actions_are_rejected_without_changing_state():
         with pytest.raises(ProtocolError) as err:
             world.step(np.array(actions))
         assert err.value.code == code
+    # Lists as they come off the wire: ragged ones and 2-D ones are refused, naming the field.
+    for actions, code in (([[0], 1], "invalid_action"), ([[0], [0]], "wrong_action_count")):
+        with pytest.raises(ProtocolError) as err:
+            world.step(actions)
+        assert err.value.code == code and "'actions'" in err.value.message
     assert np.array_equal(world.position, before)
+
+
+def test_ragged_reset_index_is_bad_request():
+    world = make_world(start=(4, 4), num_envs=2)
+    for index in ([[0], 1], [0, [1, [0]]], [[0], [1]]):
+        with pytest.raises(ProtocolError) as err:
+            world.reset(index=index)
+        assert err.value.code == "bad_request" and "'index'" in err.value.message
 
 
 def test_step_before_reset_needs_reset():

@@ -693,7 +693,10 @@ class MinimalSimulator:
     def step(self, request: dict) -> dict:
         """Section 4.4: step every environment of the session once."""
         session = self.session_of(request)
-        actions = np.asarray(require(request, "actions", (np.ndarray, list)))
+        try:
+            actions = np.asarray(require(request, "actions", (np.ndarray, list)))
+        except ValueError:  # a ragged list such as [[0], 1]
+            raise ProtocolError("invalid_action", "actions must be a flat list or Array of integers") from None
         if actions.dtype.kind not in "iu" and actions.size > 0:
             raise ProtocolError("invalid_action", f"actions must be integers, got dtype {actions.dtype.str}")
         reply = session.step(actions.astype(np.int64))
