@@ -1,4 +1,4 @@
-"""Command line of the evaluation side: ``covrl eval``, ``covrl render``, ``covrl plot``, ``covrl watch``.
+"""Command line of the evaluation side: ``covrl eval``, ``render``, ``plot``, ``watch`` and ``results``.
 
 ``register(subparsers)`` adds them to the ``covrl`` command; each subparser sets
 ``func(args) -> int`` (the exit code). Heavy libraries (SB3, Pillow, matplotlib, TensorBoard)
@@ -12,11 +12,12 @@ import argparse
 from evaluation.evaluate_cmd import add_eval_parser
 from evaluation.plot import add_plot_parser
 from evaluation.render import add_render_parser
+from evaluation.results import add_results_parser
 from evaluation.watch import add_watch_parser
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``eval``, ``render``, ``plot`` and ``watch`` to ``subparsers``.
+    """Add ``eval``, ``render``, ``plot``, ``watch`` and ``results`` to ``subparsers``.
 
     :param subparsers: the ``covrl`` command's subparsers.
     """
@@ -24,3 +25,4 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_render_parser(subparsers)
     add_plot_parser(subparsers)
     add_watch_parser(subparsers)
+    add_results_parser(subparsers)

@@ -83,7 +83,9 @@ def run_eval(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         return _usage(str(exc))
     try:
-        evaluations = _run_all(agents, scenarios, args)
+        evaluations = run_agents(
+            agents, scenarios, args.connect, args.sim, args.zenoh_config, args.num_envs, args.max_steps
+        )
     except (ProtocolError, RuntimeError) as exc:
         print(f"covrl eval: {exc}", file=sys.stderr)
         return 1
@@ -111,34 +113,51 @@ def _build_agent(kind: str, value: str, args: argparse.Namespace) -> Agent:
         agent = make_agent(value, seed=args.seed)
         agent.initial_coverage = args.initial_coverage
         return agent
-    path = Path(value)
+    return load_model_agent(value, deterministic=args.deterministic, name=value)
+
+
+def load_model_agent(path: str | Path, deterministic: bool = False, name: str | None = None) -> PolicyAgent:
+    """A trained policy from a ``covrl train`` checkpoint, with the environment settings it carries.
+
+    :raises ValueError: when there is no checkpoint at ``path``.
+    """
+    path = Path(path)
     if not path.is_file():
-        raise ValueError(f"no checkpoint at {value}; train one with: covrl train --out runs/NAME")
+        raise ValueError(f"no checkpoint at {path}; train one with: covrl train --out runs/NAME")
     from trainer.checkpoints import load_policy
 
     model, settings = load_policy(path, device="cpu")
-    return PolicyAgent(model, settings.get("env", {}), name=value, deterministic=args.deterministic)
+    return PolicyAgent(model, settings.get("env", {}), name=name or str(path), deterministic=deterministic)
 
 
-def _run_all(agents: list[Agent], scenarios: list[Scenario], args: argparse.Namespace) -> list[Evaluation]:
-    """Evaluate each agent in its own session on one simulator (started here unless ``--connect``)."""
+def run_agents(
+    agents: list[Agent],
+    scenarios: list[Scenario],
+    connect: list[str] | None = None,
+    sim_id: str | None = None,
+    zenoh_config: str | None = None,
+    num_envs: int = 64,
+    max_steps: int = 500,
+) -> list[Evaluation]:
+    """Evaluate each agent in its own session on one simulator (a local process unless ``connect``).
+
+    :return: one :class:`Evaluation` per agent, in order.
+    """
     from protocol.client import SimClient
 
     with ExitStack() as stack:
-        if args.connect:
-            connect, sim_id = args.connect, args.sim
-        else:
+        if not connect:
             from trainer.local_sim import LocalSimulator
 
-            local = stack.enter_context(LocalSimulator(extra_args=["--max-envs", str(max(args.num_envs, 1))]))
+            local = stack.enter_context(LocalSimulator(extra_args=["--max-envs", str(max(num_envs, 1))]))
             connect, sim_id = [local.endpoint], local.sim_id
-        client = stack.enter_context(SimClient(connect, sim_id=sim_id, zenoh_config=args.zenoh_config))
-        limit = int(client.hello.get("limits", {}).get("max_envs_per_session", args.num_envs))
-        num_envs = min(args.num_envs, limit)
+        client = stack.enter_context(SimClient(connect, sim_id=sim_id, zenoh_config=zenoh_config))
+        limit = int(client.hello.get("limits", {}).get("max_envs_per_session", num_envs))
+        num_envs = min(num_envs, limit)
         evaluations = []
         for agent in agents:
             progress = _progress(agent.name, len(scenarios))
-            evaluations.append(evaluate(lambda s: client.create(**s), agent, scenarios, num_envs, args.max_steps, progress))
+            evaluations.append(evaluate(lambda s: client.create(**s), agent, scenarios, num_envs, max_steps, progress))
             if progress is not None:
                 sys.stderr.write("\n")
         return evaluations

@@ -54,6 +54,14 @@ def format_table(summaries: Sequence[Summary], note: bool = True) -> str:
     return "\n".join(lines + ([TABLE_NOTE] if note else []))
 
 
+def format_markdown(summaries: Sequence[Summary]) -> str:
+    """Render one row per agent as a Markdown table (the columns of :func:`format_table`)."""
+    lines = ["| " + " | ".join(header for header, _ in TABLE_COLUMNS) + " |"]
+    lines.append("|" + "---|" * len(TABLE_COLUMNS))
+    lines += ["| " + " | ".join(cell(s) for _, cell in TABLE_COLUMNS) + " |" for s in summaries]
+    return "\n".join(lines)
+
+
 def csv_text(rows: Sequence[tuple[Episode, EpisodeMetrics]]) -> str:
     """The CSV (header + one row per episode) of ``(episode, metrics)`` pairs."""
     buffer = io.StringIO()
