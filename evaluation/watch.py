@@ -1,8 +1,10 @@
 """``covrl watch``: a live terminal view of a running session, fed by the simulator's step stream.
 
-The simulator publishes a Frame on ``covrl/sim/{sim}/stream/{session}`` after each step and
-reset while someone listens (PROTOCOL.md section 6). This viewer subscribes to one session (or
-to ``/*``, all of them), and draws one environment of each frame: the grid (north up), the
+The simulator publishes a Frame on ``covrl/sim/{sim}/stream/{stream}`` after each step and
+reset while someone listens (PROTOCOL.md section 6); ``{stream}`` is the session's stream id
+(the ``stream`` of its ``create`` reply, ``RemoteSession.stream``, also in the simulator's log),
+not its session id, which stays a secret. This viewer subscribes to one stream (or to ``/*``,
+every session's), and draws one environment of each frame: the grid (north up), the
 covered cells, the obstacles, the robot, the step count and the last reward. Frames that arrive
 faster than ``--fps`` are skipped (the newest is drawn).
 """
@@ -47,7 +49,7 @@ def format_frame(frame: dict[str, Any], row: int, colour: bool = False) -> str:
     step_text = f"step {int(steps[row])}  " if steps is not None else ""
     done = "  episode ended" if bool(frame["done"][row]) else ""
     header = (
-        f"session {str(frame.get('session', '?'))[:8]}  env {int(frame['index'][row])}  "
+        f"stream {str(frame.get('stream', '?'))[:16]}  env {int(frame['index'][row])}  "
         f"frame {frame.get('seq', '?')} ({frame.get('kind', '?')})  {step_text}"
         f"covered {int(frame['covered'][row])}/{int(frame['coverable'][row])}  "
         f"reward {float(frame['reward'][row]):+.2f}{done}"
@@ -75,7 +77,7 @@ def watch(
     """Subscribe to ``key`` and draw frames until ``frames`` were drawn (or forever).
 
     :param zsession: an open Zenoh session.
-    :param key: the stream key expression (one session, or ``.../stream/*``).
+    :param key: the stream key expression (one stream, or ``.../stream/*``).
     :param env: the environment to draw.
     :param frames: stop after drawing this many frames (None: run until interrupted).
     :param fps: most frames drawn per second; older pending frames are skipped.
@@ -121,12 +123,15 @@ def add_watch_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
         "watch",
         help="live terminal view of a running session (the simulator's step stream)",
         description="Subscribe to a simulator's step stream and draw one environment of every frame: grid, "
-        "robot, covered cells, step and reward. Without --session, every session of the simulator is shown.",
+        "robot, covered cells, step and reward. Without --stream, every session of the simulator is shown.",
     )
     parser.add_argument("--connect", action="append", metavar="EP", help="Zenoh endpoint (default tcp/127.0.0.1:7447)")
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
     parser.add_argument("--sim", metavar="ID", help="simulator id (default: the only simulator found)")
-    parser.add_argument("--session", metavar="ID", help="full session id (default: all sessions, stream/*)")
+    parser.add_argument("--stream", metavar="ID", help="the session's stream id, the 'stream' of its create reply "
+                        "(default: all sessions, stream/*)")
+    # Protocol 1.1 streams were keyed by the session id; 1.2 keeps that id secret (refused with a hint).
+    parser.add_argument("--session", metavar="ID", help=argparse.SUPPRESS)
     parser.add_argument("--env", type=int, default=0, metavar="N", help="environment to draw (default %(default)s)")
     parser.add_argument("--frames", type=int, default=None, metavar="N", help="exit after drawing N frames")
     parser.add_argument("--fps", type=float, default=20.0, help="most frames drawn per second (default %(default)s)")
@@ -144,6 +149,11 @@ def run_watch(args: argparse.Namespace) -> int:
 
     if args.fps <= 0 or (args.frames is not None and args.frames < 1):
         print("covrl watch: --fps must be positive and --frames at least 1", file=sys.stderr)
+        return 2
+    if args.session is not None:
+        print("covrl watch: --session is gone (protocol 1.2): streams no longer carry the session id, "
+              "which is a secret; pass the session's stream id (the 'stream' of its create reply) "
+              "with --stream, or leave both out to watch every session", file=sys.stderr)  # fmt: skip
         return 2
     connect = args.connect or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
     try:
@@ -164,7 +174,7 @@ def run_watch(args: argparse.Namespace) -> int:
                 return 2
             sim = found[0]
         try:
-            key = stream_key(sim, args.session) if args.session else stream_all(sim)
+            key = stream_key(sim, args.stream) if args.stream else stream_all(sim)
         except ValueError as exc:
             print(f"covrl watch: {exc}", file=sys.stderr)
             return 2

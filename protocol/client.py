@@ -334,6 +334,8 @@ class RemoteSession:
     :param client: the client that created it
     :param reply: the ``create`` reply
     :ivar id: the session id (a secret: it grants access to the session)
+    :ivar stream: the session's stream id (protocol 1.2): ``covrl watch --stream`` shows its frames;
+        not a secret, it grants nothing else. None when the simulator sent none (no stream, or older)
     :ivar num_envs: number of environments stepped together
     :ivar observation_space: the observation Space map (see :mod:`protocol.spaces`)
     :ivar action_space: the action Space map
@@ -343,6 +345,8 @@ class RemoteSession:
     def __init__(self, client: SimClient, reply: dict[str, Any]) -> None:
         try:
             self.id: str = keys.validate_id(reply["session"], "session id")
+            stream = reply.get("stream")
+            self.stream: str | None = None if stream is None else keys.validate_id(stream, "stream id")
             self.num_envs: int = int(reply["num_envs"])
             self.observation_space: dict[str, Any] = validate_space(reply["observation_space"])
             self.action_space: dict[str, Any] = validate_space(reply["action_space"])

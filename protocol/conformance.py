@@ -33,7 +33,7 @@ import zenoh
 
 from protocol.codec import decode, encode
 from protocol.errors import ProtocolError
-from protocol.keys import SIM_TOKEN_ALL, client_token, rpc_key, sim_id_from_token, stream_key, validate_id
+from protocol.keys import SIM_TOKEN_ALL, client_token, rpc_key, sim_id_from_token, stream_all, stream_key, validate_id
 from protocol.reference_world import PAPER_OBS_SIZE, ReferenceEnv, Scenario, coverable_cells
 from protocol.version import CAPABILITIES, PROTOCOL_VERSION, parse_version
 
@@ -309,7 +309,7 @@ class Rpc:
 
 @dataclass
 class SessionInfo:
-    """A session opened by the suite: its id, owner, settings and spaces."""
+    """A session opened by the suite: its id, owner, settings, spaces and stream id (if any)."""
 
     id: str
     client: str
@@ -317,6 +317,7 @@ class SessionInfo:
     settings: dict[str, Any]
     observation_space: dict[str, Any]
     action_space: dict[str, Any]
+    stream: str | None = None
 
 
 class ConformanceSuite:
@@ -463,7 +464,17 @@ class ConformanceSuite:
             settings=field(reply, "settings", "create reply"),
             observation_space=check_space(field(reply, "observation_space", "create reply"), "observation_space"),
             action_space=check_space(field(reply, "action_space", "create reply"), "action_space"),
+            stream=reply.get("stream"),
         )
+        if "stream" in self.hello["capabilities"]:
+            # Section 4.2 (1.2): a separate stream id, never the session id (which is a secret).
+            expect(isinstance(info.stream, str), f"create reply stream must be a str (the stream capability is listed), got {info.stream!r}")
+            try:
+                validate_id(info.stream, "stream id")
+            except ValueError as exc:
+                raise CheckFailed(str(exc)) from None
+            expect(session_id not in info.stream and info.stream not in session_id,
+                   "create reply stream id is (or contains) the session id; it must be a separate random id")
         expect(info.num_envs == settings.get("num_envs", 1),
                f"create reply num_envs is {info.num_envs!r}, asked for {settings.get('num_envs', 1)}")
         expect(isinstance(info.settings, dict), "create reply settings is not a map")
@@ -1018,19 +1029,27 @@ class ConformanceSuite:
         return f"{len(sessions)} sessions listed with shortened ids; load {load}"
 
     def check_stream(self) -> str:
-        """With ``stream``, a subscriber on the session's stream key gets well-formed Frames."""
+        """With ``stream``, a subscriber on the session's stream key gets well-formed Frames;
+        no frame is published under the session id or carries it (section 6)."""
         self._require("stream")
         n = 2
         info = self._create(**self._base_settings(num_envs=n))
         width, height = self._grid(info)
+        ours = stream_key(self.sim_id, info.stream)
         frames: list[Any] = []
+        leaks: list[str] = []
         lock = threading.Lock()
 
         def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
             with lock:
-                frames.append(sample.payload.to_bytes())
+                if key == ours:
+                    frames.append(sample.payload.to_bytes())
+                elif info.id in key:
+                    leaks.append(key)
 
-        subscriber = self.zsession.declare_subscriber(stream_key(self.sim_id, info.id), on_sample)
+        # Every stream of the simulator, as anyone may watch them: the session id must not show.
+        subscriber = self.zsession.declare_subscriber(stream_all(self.sim_id), on_sample)
         try:
             self._reset(info)
             deadline = time.monotonic() + self.timeout
@@ -1048,6 +1067,7 @@ class ConformanceSuite:
                 time.sleep(0.02)
         finally:
             subscriber.undeclare()
+        expect(not leaks, f"Frames published under the session id ({leaks[0] if leaks else ''}); use the stream id")
         decoded = []
         for raw in frames[:len(expected)]:
             try:
@@ -1056,7 +1076,9 @@ class ConformanceSuite:
                 raise CheckFailed(f"a Frame cannot be decoded: {exc.message}") from None
         seqs = []
         for frame, (kind, reply) in zip(decoded, zip(["reset", "step", "step", "step"], expected)):
-            expect(field(frame, "session", "Frame") == info.id, "Frame session is not the full session id")
+            expect(field(frame, "stream", "Frame") == info.stream, "Frame stream is not the stream id of the create reply")
+            expect(not any(isinstance(value, str) and info.id in value for value in frame.values()),
+                   "a Frame carries the session id (a secret that grants control of the session)")
             seqs.append(field(frame, "seq", "Frame"))
             expect(field(frame, "kind", "Frame") == kind, f"Frame kind {frame['kind']!r}, expected {kind!r}")
             index = field(frame, "index", "Frame")

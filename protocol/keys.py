@@ -59,21 +59,22 @@ def op_from_rpc_key(key: Any) -> str:
     return str(key).rsplit("/", 1)[-1]
 
 
-def stream_key(sim: str, session: str) -> str:
-    """Key expression of a session's step stream.
+def stream_key(sim: str, stream: str) -> str:
+    """Key expression of a session's step stream (PROTOCOL.md section 6).
 
     :param sim: simulator id
-    :param session: full session id
-    :return: ``"covrl/sim/{sim}/stream/{session}"``
+    :param stream: the session's stream id, the ``stream`` of its ``create`` reply (protocol
+        1.2; never the session id, which is a secret)
+    :return: ``"covrl/sim/{sim}/stream/{stream}"``
     """
     return (
         f"covrl/sim/{validate_id(sim, 'simulator id')}/stream/"
-        f"{validate_id(session, 'session id')}"
+        f"{validate_id(stream, 'stream id')}"
     )
 
 
 def stream_all(sim: str) -> str:
-    """Key expression matching the streams of every session of a simulator.
+    """Key expression matching the streams of every session of a simulator (anyone may subscribe).
 
     :param sim: simulator id
     :return: ``"covrl/sim/{sim}/stream/*"``

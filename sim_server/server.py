@@ -8,8 +8,9 @@ traceback).
 
 Besides the queryable the server declares its liveliness token ``covrl/alive/sim/{sim}``
 (discovery), watches the client tokens ``covrl/alive/client/*`` (the sessions of a client whose
-token disappears are closed), and declares one stream publisher per session that publishes a
-Frame after each step and reset, but only while a subscriber matches.
+token disappears are closed), and declares one stream publisher per session, on the session's
+own random stream id (never the session id), that publishes a Frame after each step and reset,
+but only while a subscriber matches.
 
 Zenoh runs callbacks on its own threads, possibly several at once: the session table has its
 own lock and each session a lock that serialises its ``step``, ``reset`` and ``close``.
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import logging
+import secrets
 import threading
 from typing import Any, Callable
 
@@ -65,15 +67,19 @@ class SessionStream:
     frame is built (well under a microsecond), so a step nobody watches costs nothing more
     (PROTOCOL.md section 6). Polling it needs no matching-listener thread per session.
 
+    The stream has its own random id, independent of the session id: anyone may subscribe to
+    ``covrl/sim/{sim}/stream/*`` and learn stream ids, which grant nothing but the frames. The
+    session id (the secret that grants control of the session) is never published.
+
     :param zsession: the server's Zenoh session
-    :param key: the stream key expression ``covrl/sim/{sim}/stream/{session}``
-    :param session_id: the full session id (written in every frame)
+    :param sim_id: the simulator id
+    :ivar stream_id: the stream id (16 hex characters), sent in the ``create`` reply and in every frame
     """
 
-    def __init__(self, zsession: zenoh.Session, key: str, session_id: str) -> None:
-        self.session_id = session_id
+    def __init__(self, zsession: zenoh.Session, sim_id: str) -> None:
+        self.stream_id = secrets.token_hex(8)
         self.seq = 0
-        self._publisher = zsession.declare_publisher(key)
+        self._publisher = zsession.declare_publisher(stream_key(sim_id, self.stream_id))
 
     @property
     def active(self) -> bool:
@@ -81,11 +87,11 @@ class SessionStream:
         return self._publisher.matching_status.matching
 
     def publish(self, frame: dict[str, Any]) -> None:
-        """Publish one Frame, adding ``session`` and ``seq`` (call with the session lock held).
+        """Publish one Frame, adding ``stream`` and ``seq`` (call with the session lock held).
 
         :param frame: the frame from :meth:`CoverageWorld.frame`
         """
-        frame["session"] = self.session_id
+        frame["stream"] = self.stream_id
         frame["seq"] = self.seq
         self.seq += 1
         self._publisher.put(encode(frame))
@@ -285,7 +291,7 @@ class SimServer:
             )
         session = self.sessions.create(client, settings)
         try:
-            session.stream = SessionStream(self.zsession, stream_key(self.sim_id, session.id), session.id)
+            stream = session.stream = SessionStream(self.zsession, self.sim_id)
         except Exception:
             self.sessions.close(client, session.id)
             raise
@@ -295,12 +301,13 @@ class SimServer:
             raise ProtocolError("no_handshake", f"client {client!r} went away during create; send hello again")
         world = session.world
         logger.info(
-            "session %s created: client=%s num_envs=%d size=%dx%d obstacles=%d observation=%s",
-            session.id[:8], client, session.num_envs, session.settings.width, session.settings.height,
-            session.settings.obstacles, session.settings.observation,
+            "session %s created: client=%s stream=%s num_envs=%d size=%dx%d obstacles=%s observation=%s",
+            session.id[:8], client, stream.stream_id, session.num_envs, session.settings.width,
+            session.settings.height, session.settings.obstacles, session.settings.observation,
         )
         return {
             "session": session.id,
+            "stream": stream.stream_id,
             "num_envs": session.num_envs,
             "observation_space": world.observation_space,
             "action_space": world.action_space,

@@ -365,7 +365,7 @@ class CoverageWorld:
     # ------------------------------------------------------------------ stream
 
     def frame(self, kind: str, index: np.ndarray | None = None) -> dict:
-        """A stream Frame (PROTOCOL.md section 6) of environments ``index`` (all when None), without ``session``/``seq``.
+        """A stream Frame (PROTOCOL.md section 6) of environments ``index`` (all when None), without ``stream``/``seq``.
 
         ``grid`` codes: 0 uncovered free, 1 covered free, 2 obstacle not yet sensed, 3 sensed obstacle.
         """

@@ -277,3 +277,30 @@ def test_suite_names_exactly_the_broken_rule() -> None:
     assert failed == {"seeding", "rejected_step_changes_nothing"}, format_results(results)
     reason = next(r.reason for r in results if r.name == "seeding")
     assert "same seed 12345" in reason
+
+
+def test_suite_fails_a_simulator_whose_frames_carry_the_session_id() -> None:
+    """covrl's simulator with its frames also carrying ``session`` (the full session id, as in
+    protocol 1.1) fails the stream check and nothing else."""
+    from sim_server.server import SimServer
+
+    class LeakyServer(SimServer):
+        def _create(self, request: dict[str, Any]) -> dict[str, Any]:
+            reply = super()._create(request)
+            session = self.sessions.get(request["client"], reply["session"])
+            publish = session.stream.publish
+            session.stream.publish = lambda frame: publish({**frame, "session": session.id})
+            return reply
+
+    endpoint, sim_id = f"tcp/127.0.0.1:{free_port()}", unique_id("leaky")
+    server_session = open_zenoh(listen=[endpoint])
+    server = LeakyServer(server_session, sim_id)
+    try:
+        server.start()
+        results = run_conformance(endpoint, sim_id=sim_id)
+    finally:
+        server.close()
+        server_session.close()
+    failed = {r.name for r in results if not r.passed}
+    assert failed == {"stream"}, format_results(results)
+    assert "session id" in next(r.reason for r in results if r.name == "stream")

@@ -55,7 +55,7 @@ def test_keys_are_valid_zenoh_key_expressions_and_match_their_wildcards():
     ke = zenoh.KeyExpr
     assert ke(keys.rpc_queryable("s1")).intersects(ke(keys.rpc_key("s1", "hello")))
     assert not ke(keys.rpc_queryable("s1")).intersects(ke(keys.rpc_key("s2", "hello")))
-    assert ke(keys.stream_all("s1")).intersects(ke(keys.stream_key("s1", "sess")))
+    assert ke(keys.stream_all("s1")).intersects(ke(keys.stream_key("s1", "0123456789abcdef")))
     assert ke(keys.SIM_TOKEN_ALL).intersects(ke(keys.sim_token("s1")))
     assert not ke(keys.SIM_TOKEN_ALL).intersects(ke(keys.client_token("s1")))
     assert ke(keys.CLIENT_TOKEN_ALL).intersects(ke(keys.client_token("c1")))
@@ -82,8 +82,8 @@ def test_op_from_rpc_key():
 # -- versions --------------------------------------------------------------------------------
 
 def test_protocol_version_and_capabilities():
-    assert PROTOCOL_VERSION == "1.1.0"
-    assert parse_version(PROTOCOL_VERSION) == (1, 1, 0)
+    assert PROTOCOL_VERSION == "1.2.0"
+    assert parse_version(PROTOCOL_VERSION) == (1, 2, 0)
     assert CAPABILITIES == ("autoreset", "scenarios", "seeding", "stream", "action_mask")
 
 

@@ -5,7 +5,8 @@
   listens itself); a client without valid credentials, without the CA, or speaking plain TCP
   cannot reach it.
 - Session isolation: a client cannot step, reset or close another client's session; session
-  ids are long random strings, and ``status`` never reveals a usable one.
+  ids are long random strings, and neither ``status`` nor the step stream (keyed by a separate
+  stream id) reveals a usable one.
 - Bounded sizes: ``--max-request-bytes`` and ``--max-sessions`` give ``too_large`` and
   ``limit_reached``, and the simulator keeps serving.
 """
@@ -231,28 +232,36 @@ def test_closing_ones_own_session_leaves_the_others_running(two_clients):
     assert steps_of(bob, b.id) == 1
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="PROTOCOL.md section 6 publishes frames on covrl/sim/{sim}/stream/{session} with the full "
-    "session id (a subscriber on stream/* learns every id) and section 4.6 lists each session's client "
-    "id, so a listener can act on another client's session by sending its client id. Needs a stream "
-    "key that is not the session id (e.g. a separate random stream id in the create reply).",
-)
 def test_a_stream_listener_cannot_take_over_a_session(two_clients):
+    """Protocol 1.2: frames are published under a separate stream id, never the session id, so
+    what anyone can learn (stream keys and frames on stream/*, client ids from status) gets
+    nowhere."""
+    from protocol.codec import decode
     from protocol.keys import stream_all
 
     alice, bob = two_clients
     victim = alice.create()
-    keys: list[str] = []
-    listener = bob._zenoh.declare_subscriber(stream_all(alice.sim_id), lambda sample: keys.append(str(sample.key_expr)))
+    samples: list[tuple[str, bytes]] = []
+    listener = bob._zenoh.declare_subscriber(
+        stream_all(alice.sim_id), lambda sample: samples.append((str(sample.key_expr), sample.payload.to_bytes()))
+    )
     try:
-        wait_until(lambda: (victim.reset(), keys)[1], "a stream frame of alice's session", timeout=10)
+        wait_until(lambda: (victim.reset(), samples)[1], "a stream frame of alice's session", timeout=10)
     finally:
         listener.undeclare()
-    leaked = keys[0].rsplit("/", 1)[-1]
-    owner = next(e["client"] for e in bob.status()["sessions"] if leaked.startswith(e["session"]))
-    with pytest.raises(ProtocolError):
-        bob.request("close", {"client": owner, "session": leaked})
+    key, payload = samples[0]
+    leaked = key.rsplit("/", 1)[-1]
+    assert leaked == victim.stream and victim.stream != victim.id
+    frame = decode(payload)
+    assert frame["stream"] == victim.stream and "session" not in frame
+    assert victim.id not in key and not any(victim.id in repr(value) for value in frame.values())
+    # Client ids are listed by status (they are not secrets); with the stream id they still open nothing.
+    owners = {entry["client"] for entry in bob.status()["sessions"]}
+    assert alice.client_id in owners
+    for owner in owners:
+        for op, extra in (("close", {}), ("reset", {"seed": None, "index": None}), ("step", {"actions": zero_actions(victim)})):
+            assert_unknown_session(lambda: bob.request(op, {"client": owner, "session": leaked, **extra}))
+    victim.step(zero_actions(victim))  # still alice's, untouched
 
 
 # ---------------------------------------------------------------------- bounded sizes

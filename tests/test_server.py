@@ -368,7 +368,9 @@ def test_a_client_without_token_keeps_its_sessions_until_close(client: RawClient
 def test_stream_frames_reach_a_subscriber(client: RawClient, sim_server: tuple[str, str], zenoh_session):
     endpoint, sim_id = sim_server
     created = client.create(num_envs=2, width=6, height=5, seed=3)
-    session = created["session"]
+    session, stream = created["session"], created["stream"]
+    # The stream has its own random id (protocol 1.2): the session id is a secret, never published.
+    assert re.fullmatch(r"[0-9a-f]{16}", stream) and stream not in session
     # Steps nobody watches publish nothing: the first frame a subscriber gets later has seq 0.
     assert client.request("reset", session_request(client, session)).ok
     for _ in range(3):
@@ -376,8 +378,14 @@ def test_stream_frames_reach_a_subscriber(client: RawClient, sim_server: tuple[s
     frames: list[dict[str, Any]] = []
     everything: list[dict[str, Any]] = []
     viewer = zenoh_session(endpoint)
-    viewer.declare_subscriber(stream_key(sim_id, session), lambda sample: frames.append(decode(sample.payload.to_bytes())))
-    viewer.declare_subscriber(stream_all(sim_id), lambda sample: everything.append(decode(sample.payload.to_bytes())))
+    viewer.declare_subscriber(stream_key(sim_id, stream), lambda sample: frames.append(decode(sample.payload.to_bytes())))
+    keys: list[str] = []
+
+    def on_any(sample: Any) -> None:
+        keys.append(str(sample.key_expr))
+        everything.append(decode(sample.payload.to_bytes()))
+
+    viewer.declare_subscriber(stream_all(sim_id), on_any)
     wait_for_simulator(viewer, sim_id)
     assert client.request("reset", session_request(client, session)).ok
 
@@ -390,7 +398,7 @@ def test_stream_frames_reach_a_subscriber(client: RawClient, sim_server: tuple[s
     seqs = [frame["seq"] for frame in frames]
     assert seqs == list(range(len(seqs)))
     frame = frames[-1]
-    assert frame["session"] == session and frame["kind"] == "step"
+    assert frame["stream"] == stream and "session" not in frame and frame["kind"] == "step"
     assert frame["index"].tolist() == [0, 1]
     assert frame["position"].shape == (2, 2) and frame["grid"].shape == (2, 5, 6)
     assert frame["obs"].shape == (2, 11) and frame["reward"].dtype == np.float32
@@ -401,6 +409,8 @@ def test_stream_frames_reach_a_subscriber(client: RawClient, sim_server: tuple[s
     poll(lambda: bool(frames), "the reset frame")
     assert frames[0]["kind"] == "reset" and frames[0]["index"].tolist() == [1]
     assert everything, "a subscriber on stream/* sees the session's frames too"
+    assert set(keys) == {stream_key(sim_id, stream)}
+    assert not any(session in repr(value) for frame in everything for value in frame.values())
 
 
 # ---------------------------------------------------------------------- shutdown

@@ -22,9 +22,10 @@ def test_format_frame_draws_north_up_with_the_robot_and_counts():
     world = CoverageWorld(WorldSettings.from_dict({"scenarios": [scenario]}))
     world.reset()
     world.step(np.array([2]))  # north to (0, 1); the rays have met (1, 1), not (3, 2)
-    frame = {"session": "abcdefgh1234", "seq": 7, **world.frame("step")}
+    frame = {"stream": "0123456789abcdef", "seq": 7, **world.frame("step")}
     text = format_frame(frame, pick_row(frame, 0))
     header, *rows = text.splitlines()
+    assert header.startswith("stream 0123456789abcdef  env 0")
     assert "env 0" in header and "frame 7 (step)" in header and "step 1" in header
     assert f"covered {int(world.covered[0])}/{int(world.coverable[0])}" in header
     assert rows == [
@@ -55,11 +56,47 @@ def test_watch_draws_frames_of_a_stepping_session_and_exits_after_n(sim_server):
             watcher.wait()
     assert watcher.returncode == 0, err
     assert f"covrl/sim/{sim_id}/stream/*" in err
-    headers = [line for line in out.splitlines() if line.startswith("session ")]
+    headers = [line for line in out.splitlines() if line.startswith("stream ")]
     assert len(headers) == 3
-    assert all(f"session {session.id[:8]}  env 0" in line for line in headers)
-    grid_lines = [line for line in out.splitlines() if line and not line.startswith("session ")]
+    assert all(f"stream {session.stream}  env 0" in line for line in headers)
+    assert session.id not in out + err  # the session id is a secret; the stream id is not
+    grid_lines = [line for line in out.splitlines() if line and not line.startswith("stream ")]
     assert len(grid_lines) == 3 * 9 and sum(line.count("@") for line in grid_lines) == 3
+
+
+def test_watch_one_stream_by_its_id(sim_server):
+    endpoint, sim_id = sim_server
+    with SimClient(endpoint, sim_id=sim_id) as client:
+        other = client.create(num_envs=1, seed=1)
+        watched = client.create(num_envs=1, seed=2)
+        assert watched.stream and watched.stream != other.stream
+        command = [sys.executable, "-m", "covrl", "watch", "--connect", endpoint, "--sim", sim_id,
+                   "--stream", watched.stream, "--frames", "2", "--timeout", "60", "--plain"]  # fmt: skip
+        watcher = subprocess.Popen(command, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            other.reset()
+            watched.reset()
+            deadline = time.monotonic() + 60
+            while watcher.poll() is None and time.monotonic() < deadline:
+                other.step(np.array([0]))
+                watched.step(np.array([2]))
+                time.sleep(0.02)
+            out, err = watcher.communicate(timeout=30)
+        finally:
+            if watcher.poll() is None:
+                watcher.kill()
+                watcher.wait()
+    assert watcher.returncode == 0, err
+    assert f"covrl/sim/{sim_id}/stream/{watched.stream}" in err
+    headers = [line for line in out.splitlines() if line.startswith("stream ")]
+    assert len(headers) == 2 and all(line.startswith(f"stream {watched.stream}  ") for line in headers)
+
+
+def test_watch_refuses_the_old_session_option():
+    done = subprocess.run([sys.executable, "-m", "covrl", "watch", "--session", "0" * 32, "--frames", "1"],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 2
+    assert "--stream" in done.stderr and "secret" in done.stderr
 
 
 def test_watch_without_a_simulator_says_how_to_start_one(tmp_path):
