@@ -17,6 +17,7 @@ once it disappears, every request raises :class:`~protocol.errors.SimulatorLost`
 
 from __future__ import annotations
 
+import logging
 import secrets
 import threading
 from collections.abc import Sequence
@@ -31,6 +32,8 @@ from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, Simula
 from protocol.spaces import validate_space
 from protocol.transport import open_zenoh
 from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible
+
+logger = logging.getLogger("covrl.client")
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # ``create`` may draw many layouts, so it gets a longer timeout (PROTOCOL.md section 8).
@@ -95,6 +98,7 @@ class SimClient:
         client_id: str | None = None,
     ) -> None:
         self.endpoints: list[str] = [connect] if isinstance(connect, str) else list(connect or [])
+        self.zenoh_config = zenoh_config
         self.timeout = float(timeout)
         self.client_id: str = keys.validate_id(
             client_id if client_id is not None else f"client-{secrets.token_hex(8)}", "client id"
@@ -156,7 +160,12 @@ class SimClient:
             if sim is not None:
                 self.sim_id = sim  # under the lock: a DELETE from now on marks us lost
                 return sim
-        where = ", ".join(self.endpoints) if self.endpoints else "Zenoh scouting (no --connect)"
+        where = ", ".join(self.endpoints)
+        if self.zenoh_config is not None:
+            config = f"the Zenoh config file {self.zenoh_config}"
+            where = f"{where} and {config}" if where else f"{config} (its endpoints and scouting; no --connect)"
+        elif not where:
+            where = "Zenoh scouting (no --connect, no config file)"
         which = f"simulator {wanted!r}" if wanted is not None else "no covrl simulator"
         seen = f" (simulators seen: {', '.join(others)})" if others else ""
         raise SimulatorUnreachable(
@@ -297,7 +306,9 @@ class SimClient:
     def close(self) -> None:
         """Close the open sessions (best effort), withdraw the client token, close Zenoh.
 
-        Safe to call more than once.
+        Never raises: what fails is logged (the simulator frees our sessions anyway once our
+        token disappears). Zenoh's own close can time out (after about 10 s, with a simulator
+        that is frozen, or a link that is reconnecting). Safe to call more than once.
         """
         if self._closed:
             return
@@ -305,17 +316,23 @@ class SimClient:
             for session in list(self._sessions.values()):
                 try:
                     session.close()
-                except ProtocolError:
-                    pass  # the simulator frees them anyway when our token disappears
+                except Exception as exc:  # timeouts, a lost simulator, Zenoh errors
+                    logger.info(
+                        "closing session %s... on %s failed (%s); the simulator frees it when our token disappears",
+                        session.id[:8], self.sim_id, exc,
+                    )
         self._closed = True
         for entity in (*self._queriers.values(), self._watcher, self._token):
             if entity is not None:
                 try:
                     entity.undeclare()
-                except zenoh.ZError:
-                    pass
+                except Exception:
+                    logger.debug("undeclaring %r failed", entity, exc_info=True)
         self._queriers.clear()
-        self._zenoh.close()
+        try:
+            self._zenoh.close()
+        except Exception as exc:  # e.g. zenoh.ZError "close operation timed out"
+            logger.warning("closing the Zenoh session of client %s failed: %s (ignored)", self.client_id, exc)
 
     def __enter__(self) -> SimClient:
         return self

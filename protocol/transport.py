@@ -140,6 +140,32 @@ def open_zenoh(
     except zenoh.ZError as exc:
         raise ValueError(
             f"cannot open Zenoh (connect={_as_list(connect)}, listen={_as_list(listen)}, "
-            f"config_file={config_file!r}): {exc}. Check the endpoints (a listen port may "
-            "already be in use) and the configuration"
+            f"config_file={config_file!r}): {exc}. {_open_hints(config)}"
         ) from None
+
+
+def _open_hints(config: zenoh.Config) -> str:
+    """What to check when ``zenoh.open(config)`` failed, from what the configuration does."""
+    try:
+        mode = _get(config, "mode")
+    except (zenoh.ZError, ValueError):
+        mode = None
+
+    def endpoints(key: str) -> list:
+        try:
+            value = _get(config, key)
+        except (zenoh.ZError, ValueError):
+            return []
+        if isinstance(value, dict):  # per-mode form {"peer": [...], "router": [...]}
+            value = value.get(mode, [])
+        return [e for e in value or [] if not str(e).endswith(":0")]  # port 0: any free port
+    hints = []
+    if endpoints("listen/endpoints"):
+        hints.append("a listen port may already be in use")
+    if endpoints("connect/endpoints") or mode == "client":
+        hints.append(
+            "the router or peer to connect to may not be running, or may have refused this session: "
+            "check the credentials (transport/auth/usrpwd user and password) and the TLS settings "
+            "(transport/link/tls: root CA certificate, server name, client certificate)"
+        )
+    return "Check the endpoints and the configuration" + (f": {'; '.join(hints)}" if hints else "")

@@ -171,6 +171,50 @@ def test_unreachable_names_the_endpoint_and_how_to_start_a_simulator():
     assert f"start one with: covrl sim serve --listen {endpoint}" in info.value.message
 
 
+def test_unreachable_with_a_config_file_names_the_file(tmp_path):
+    """No --connect, the endpoints come from a config file: the message names the file."""
+    config = tmp_path / "trainer.json5"
+    config.write_text(
+        '{ mode: "peer", connect: { endpoints: ["tcp/127.0.0.1:%d"] }, scouting: { multicast: { enabled: false } } }'
+        % free_port()
+    )
+    with pytest.raises(SimulatorUnreachable) as info:
+        SimClient(None, sim_id=unique_id("absent"), zenoh_config=str(config), discover_timeout=1.0)
+    assert f"the Zenoh config file {config}" in info.value.message
+    assert "via Zenoh scouting" not in info.value.message
+
+
+def test_close_never_raises(sim: SimProcess, caplog: pytest.LogCaptureFixture):
+    """A frozen simulator can make Zenoh's own close time out (ZError after about 10 s) and
+    closing the sessions fail: close logs that and returns."""
+    import zenoh
+
+    class ClosingFails:
+        def __init__(self, real: zenoh.Session) -> None:
+            self.real = real
+
+        def __getattr__(self, name: str):
+            return getattr(self.real, name)
+
+        def close(self) -> None:
+            self.real.close()
+            raise zenoh.ZError("close operation timed out")
+
+    client = SimClient(sim.endpoint, sim_id=sim.sim_id, discover_timeout=POLL_TIMEOUT)
+    session = client.create()
+
+    def failing_close() -> None:
+        raise RequestTimeout("simulator did not answer 'close' within 5 s")
+
+    session.close = failing_close
+    client._zenoh = ClosingFails(client._zenoh)
+    with caplog.at_level("INFO", logger="covrl.client"):
+        client.close()
+        client.close()  # still safe twice
+    assert "close operation timed out" in caplog.text and session.id[:8] in caplog.text
+    assert client._zenoh.real.is_closed()
+
+
 def test_unknown_sim_id_is_unreachable_and_lists_the_ones_seen(sim: SimProcess):
     with pytest.raises(SimulatorUnreachable) as info:
         SimClient(sim.endpoint, sim_id=unique_id("other"), discover_timeout=2.0)

@@ -18,7 +18,7 @@ from protocol.errors import (
     SimulatorUnreachable,
 )
 from protocol.spaces import box, discrete, validate_space
-from protocol.transport import make_config, validate_endpoint
+from protocol.transport import make_config, open_zenoh, validate_endpoint
 
 # -- errors ----------------------------------------------------------------------------------
 
@@ -179,3 +179,27 @@ def test_config_file_mode_is_respected(tmp_path):
 def test_unreadable_config_file_is_value_error(tmp_path):
     with pytest.raises(ValueError, match="cannot load Zenoh config file"):
         make_config(config_file=str(tmp_path / "missing.json5"))
+
+
+def test_a_refused_client_mode_connection_mentions_credentials_and_tls(tmp_path):
+    """A router that refuses a client (bad credentials, untrusted TLS) looks like one that is not
+    there: "Unable to connect". The message says what to check, and no listen port is involved."""
+    from conftest import free_port
+
+    path = tmp_path / "client.json5"
+    path.write_text('{ mode: "client", connect: { timeout_ms: 500 }, scouting: { multicast: { enabled: false } } }')
+    with pytest.raises(ValueError) as info:
+        open_zenoh(connect=[f"tcp/127.0.0.1:{free_port()}"], config_file=str(path))
+    message = str(info.value)
+    assert "Unable to connect" in message and str(path) in message
+    assert "credentials" in message and "TLS" in message
+    assert "listen port" not in message
+
+
+def test_open_hints_follow_the_configuration():
+    from protocol.transport import _open_hints
+
+    assert "a listen port may already be in use" in _open_hints(make_config(listen=["tcp/127.0.0.1:7000"]))
+    assert "credentials" not in _open_hints(make_config(listen=["tcp/127.0.0.1:7000"]))
+    assert "credentials" in _open_hints(make_config(connect=["tcp/127.0.0.1:7000"]))
+    assert "listen port" not in _open_hints(make_config())  # the default listener is on port 0
