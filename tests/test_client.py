@@ -269,6 +269,7 @@ def test_timeout_when_the_simulator_does_not_answer(sim: SimProcess):
         session = client.create(num_envs=1)
         session.reset()
         sim.process.send_signal(signal.SIGSTOP)  # alive (token kept for now) but frozen
+        wait_until(lambda: _stopped(sim.process.pid), "the simulator to be stopped")  # signals are asynchronous
         try:
             with pytest.raises(RequestTimeout) as info:
                 session.step(np.zeros(1, dtype=np.int64))
@@ -281,6 +282,12 @@ def test_timeout_when_the_simulator_does_not_answer(sim: SimProcess):
         # Served again once resumed.
         wait_until(lambda: _answers(client), "the resumed simulator to answer")
         assert not client.lost
+
+
+def _stopped(pid: int) -> bool:
+    """Whether process ``pid`` is stopped (state ``T`` in /proc/<pid>/stat)."""
+    with open(f"/proc/{pid}/stat") as handle:
+        return handle.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
 
 
 def _answers(client: SimClient) -> bool:
