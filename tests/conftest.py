@@ -67,11 +67,12 @@ class SimProcess:
 
     :param extra_args: more ``serve`` arguments, e.g. ``["--max-sessions", "1"]``
     :param sim_id: the simulator id (default: a unique one)
+    :param endpoint: where to listen (default: a free loopback port), e.g. a killed simulator's
     """
 
-    def __init__(self, extra_args: tuple[str, ...] = (), sim_id: str | None = None) -> None:
+    def __init__(self, extra_args: tuple[str, ...] = (), sim_id: str | None = None, endpoint: str | None = None) -> None:
         self.sim_id = sim_id or unique_id("sim")
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.stdout_lines: list[str] = []
         self._lines: queue.Queue[str | None] = queue.Queue()
         self._stderr = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
@@ -136,14 +137,14 @@ class SimProcess:
 
 @pytest.fixture
 def start_sim_server() -> Iterator[Callable[..., SimProcess]]:
-    """Factory fixture: ``start_sim_server(*extra_args, sim_id=None)`` -> a ready :class:`SimProcess`.
+    """Factory fixture: ``start_sim_server(*extra_args, sim_id=None, endpoint=None)`` -> a ready :class:`SimProcess`.
 
     At teardown each process still running is stopped with SIGTERM and must exit with code 0.
     """
     started: list[SimProcess] = []
 
-    def start(*extra_args: str, sim_id: str | None = None) -> SimProcess:
-        sim = SimProcess(tuple(extra_args), sim_id=sim_id)
+    def start(*extra_args: str, sim_id: str | None = None, endpoint: str | None = None) -> SimProcess:
+        sim = SimProcess(tuple(extra_args), sim_id=sim_id, endpoint=endpoint)
         started.append(sim)
         sim.wait_ready()
         return sim

@@ -80,6 +80,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--save-every", type=_positive_int, metavar="N",
                         help="steps between periodic checkpoints (default: a twentieth of --steps)")
     parser.add_argument("--observation", metavar="NAME", help="observation preset of the simulator (default paper)")
+    parser.add_argument("--reconnect", action="store_true",
+                        help="when the simulator is lost, save a checkpoint, wait for one at the same endpoint "
+                        "(same --sim; a new local one without --connect) and continue training")
+    parser.add_argument("--reconnect-timeout", type=float, default=120.0, metavar="S",
+                        help="seconds to wait for a simulator with --reconnect before stopping (default 120)")
     parser.set_defaults(func=main)  # fmt: skip
 
 
@@ -116,6 +121,8 @@ def main(args: argparse.Namespace) -> int:
             overrides=args.overrides,
             save_every=args.save_every,
             observation=args.observation,
+            reconnect=args.reconnect,
+            reconnect_timeout=args.reconnect_timeout,
         )
     except TrainingStopped as exc:
         print(f"covrl train: {'' if exc.reason == 'interrupted' else 'error: '}{exc}", file=sys.stderr)

@@ -9,7 +9,9 @@ Read top to bottom, :func:`run_training`:
 3. opens a :class:`~trainer.vec_env.RemoteVecEnv` and builds (or loads) the SB3 model;
 4. learns, with checkpoints at the paper's milestones, every ``save_every`` steps and at the
    end; on Ctrl-C or a lost or failing simulator it saves a checkpoint and raises
-   :class:`TrainingStopped` carrying the exact command that resumes the run.
+   :class:`TrainingStopped` carrying the exact command that resumes the run. With
+   ``reconnect`` a lost simulator is waited for instead (:func:`wait_for_simulators`): once one
+   answers again the same steps (2 and 3) open a new environment and training continues.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import json
 import os
 import shlex
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,7 +45,7 @@ from trainer.callbacks import (
 from covrl.files import write_atomic
 from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint
 from trainer.hyperparams import algorithm_class, resolve_hyperparams
-from trainer.local_sim import LocalSimulator
+from trainer.local_sim import LocalSimulator, SimulatorStartError
 from trainer.remote_env import env_settings
 from trainer.vec_env import RemoteVecEnv
 
@@ -165,7 +168,11 @@ def find_simulators(endpoint: str | None, zenoh_config: str | None = None, timeo
 
 
 def open_clients(
-    endpoint: str | None, sim_ids: list[str], all_sims: bool = False, zenoh_config: str | None = None
+    endpoint: str | None,
+    sim_ids: list[str],
+    all_sims: bool = False,
+    zenoh_config: str | None = None,
+    timeout: float = 5.0,
 ) -> list[SimClient]:
     """
     Connect to the simulators to train on: every one found (``all_sims``), those named in
@@ -173,20 +180,101 @@ def open_clients(
 
     :param endpoint: where to connect (``None``: as ``zenoh_config`` says).
     :param zenoh_config: optional Zenoh JSON5 configuration file (TLS, client mode, ...).
+    :param timeout: seconds to wait for each simulator to appear.
     :return: one open client per simulator (the caller closes them).
     :raises protocol.errors.SimulatorUnreachable: when a simulator is not found.
     """
     if all_sims:
-        sim_ids = find_simulators(endpoint, zenoh_config) or sim_ids
+        sim_ids = find_simulators(endpoint, zenoh_config, timeout) or sim_ids
     clients: list[SimClient] = []
     try:
         for sim_id in sim_ids or [None]:
-            clients.append(SimClient(endpoint, sim_id=sim_id, zenoh_config=zenoh_config))
+            clients.append(SimClient(endpoint, sim_id=sim_id, zenoh_config=zenoh_config, discover_timeout=timeout))
     except BaseException:
         for client in clients:
             client.close()
         raise
     return clients
+
+
+@dataclass
+class Simulators:
+    """
+    The simulators a run trains on and the environment over them, as :func:`open_simulators`
+    opened them; :meth:`close` closes the environment, the clients and a local simulator.
+    """
+
+    endpoint: str | None
+    clients: list[SimClient]
+    env: RemoteVecEnv
+    local: LocalSimulator | None
+    closer: contextlib.ExitStack
+
+    @property
+    def names(self) -> str:
+        """The ids of the simulators lost (all of them when none is known to be lost), comma-separated."""
+        return ", ".join(c.sim_id for c in self.clients if c.lost) or ", ".join(c.sim_id for c in self.clients)
+
+    def close(self) -> None:
+        self.closer.close()
+
+
+def open_simulators(
+    connect: str | None,
+    sim_ids: list[str],
+    all_sims: bool,
+    zenoh_config: str | None,
+    n_envs: int | None,
+    env_kwargs: dict[str, Any],
+    timeout: float = 5.0,
+    verbose: int = 1,
+) -> Simulators:
+    """
+    Start a local simulator (when neither ``connect`` nor ``zenoh_config`` says where simulators
+    are), connect to the simulators (see :func:`open_clients`) and open a
+    :class:`~trainer.vec_env.RemoteVecEnv` of ``n_envs`` environments (default: one per simulator)
+    over them. Used at the start of a run and again after a reconnect.
+
+    :param timeout: seconds to wait for each simulator to appear.
+    :return: everything opened (the caller closes it).
+    :raises UsageError: ``n_envs`` is fewer than the simulators.
+    :raises protocol.errors.SimulatorUnreachable: when a simulator is not found.
+    :raises trainer.local_sim.SimulatorStartError: the local simulator did not start.
+    """
+    with contextlib.ExitStack() as stack:
+        endpoint, targets, local = connect, sim_ids, None
+        if connect is None and zenoh_config is None:
+            local = stack.enter_context(LocalSimulator(sim_id=sim_ids[0] if sim_ids else None))
+            endpoint, targets = local.endpoint, [local.sim_id]
+            _say(verbose, f"started local simulator {local.sim_id} on {local.endpoint}")
+        clients = open_clients(endpoint, targets, all_sims, zenoh_config, timeout)
+        for client in clients:
+            stack.callback(client.close)
+        n_envs = n_envs or len(clients)
+        if n_envs < len(clients):
+            raise UsageError(f"--n-envs {n_envs} is fewer than the {len(clients)} simulators to use")
+        env = RemoteVecEnv(n_envs, clients=clients, **env_kwargs)
+        stack.callback(env.close)
+        return Simulators(endpoint, clients, env, local, stack.pop_all())
+
+
+def wait_for_simulators(open_again: Callable[[float], Simulators], timeout: float) -> tuple[Simulators | None, str]:
+    """
+    Call ``open_again(attempt_timeout)`` (:func:`open_simulators` with the run's settings) until
+    it succeeds or ``timeout`` seconds have passed.
+
+    :return: the simulators opened, or ``None`` and the last error.
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        remaining = deadline - time.monotonic()
+        try:
+            return open_again(min(5.0, max(remaining, 1.0))), ""
+        except (ProtocolError, ValueError, SimulatorStartError) as exc:
+            last = getattr(exc, "message", None) or str(exc)
+        if time.monotonic() >= deadline:
+            return None, last
+        time.sleep(min(0.5, max(deadline - time.monotonic(), 0.0)))
 
 
 def run_training(
@@ -207,6 +295,8 @@ def run_training(
     save_every: int | None = None,
     observation: str | None = None,
     milestones: list[int] | None = None,
+    reconnect: bool = False,
+    reconnect_timeout: float = 120.0,
     verbose: int = 1,
 ) -> TrainResult:
     """
@@ -237,10 +327,15 @@ def run_training(
     :param observation: observation preset (default ``"paper"``).
     :param milestones: step counts of the named checkpoints (default: the paper's, see
         :func:`trainer.callbacks.paper_milestones`).
+    :param reconnect: when the simulator is lost, save a checkpoint and wait up to
+        ``reconnect_timeout`` seconds for a simulator at the same endpoint (the same ids, if
+        given; a fresh local one without ``connect``), then continue training on it.
+    :param reconnect_timeout: seconds to wait for a simulator after a loss, with ``reconnect``.
     :param verbose: 1 prints SB3's log table and a summary, 0 prints nothing.
     :return: where things went and the statistics of the last 100 episodes.
     :raises UsageError: invalid or contradictory arguments.
-    :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved).
+    :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved; with
+        ``reconnect``, when no simulator came back in time).
     :raises protocol.errors.SimulatorUnreachable: no simulator at ``connect``.
     :raises protocol.errors.ProtocolError: e.g. ``version_mismatch`` or ``invalid_settings``.
     """
@@ -279,6 +374,8 @@ def run_training(
         raise UsageError("several --sim need --connect: without it one local simulator is started")
     if steps < 1 or (n_envs is not None and n_envs < 1) or (save_every is not None and save_every < 1):
         raise UsageError("--steps, --n-envs and --save-every must be positive")
+    if reconnect_timeout <= 0:
+        raise UsageError("--reconnect-timeout must be positive")
     save_every = save_every or default_save_every(steps)
     milestones = paper_milestones(env_kwargs["obstacles"]) if milestones is None else milestones
     settings: dict[str, Any] = {
@@ -297,34 +394,27 @@ def run_training(
         torch.set_num_threads(1)
 
     with contextlib.ExitStack() as stack:
-        # 2. The simulators: a local child process unless one was named.
-        endpoint, targets = connect, sim_ids
-        if local_sim:
-            local = stack.enter_context(LocalSimulator(sim_id=sim_ids[0] if sim_ids else None))
-            endpoint, targets = local.endpoint, [local.sim_id]
-            _say(verbose, f"started local simulator {local.sim_id} on {local.endpoint}")
-        clients = open_clients(endpoint, targets, all_sims, zenoh_config)
-        for client in clients:
-            stack.callback(client.close)
-        n_envs = n_envs or len(clients)
-        if n_envs < len(clients):
-            raise UsageError(f"--n-envs {n_envs} is fewer than the {len(clients)} simulators to use")
+        # 2. The simulators (a local child process unless one was named) and 3. the environments.
+        def open_sims(timeout: float = 5.0) -> Simulators:
+            return open_simulators(connect, sim_ids, all_sims, zenoh_config, n_envs, env_kwargs, timeout, verbose)
 
-        # 3. Environments and model.
-        env = RemoteVecEnv(n_envs, clients=clients, **env_kwargs)
-        stack.callback(env.close)
+        sims = open_sims()
+        stack.callback(lambda: sims.close())  # the current ones, after any reconnect
+        n_envs = sims.env.num_envs
         settings["n_envs"] = n_envs
-        settings["simulators"] = [client.hello.get("simulator", {}) for client in clients]
-        if len(clients) > 1:
-            _say(verbose, f"{n_envs} environments over simulators {', '.join(c.sim_id for c in clients)}")
+        settings["simulators"] = [client.hello.get("simulator", {}) for client in sims.clients]
+        if len(sims.clients) > 1:
+            _say(verbose, f"{n_envs} environments over simulators {', '.join(c.sim_id for c in sims.clients)}")
+
+        # 3. The model.
         cls = algorithm_class(algo)
         if resume is not None:
-            model = cls.load(resume, env=env, device=device)
+            model = cls.load(resume, env=sims.env, device=device)
             if seed is not None:
                 model.set_random_seed(seed)
         else:
             # A copy: SB3 writes into policy_kwargs (A2C adds its optimizer class), settings stay JSON.
-            model = cls("MlpPolicy", env, seed=seed, device=device, verbose=0, **copy.deepcopy(hyperparams))
+            model = cls("MlpPolicy", sims.env, seed=seed, device=device, verbose=0, **copy.deepcopy(hyperparams))
         run_dir.mkdir(parents=True, exist_ok=True)
         model.set_logger(configure(str(run_dir / "tb"), ["stdout", "tensorboard"] if verbose else ["tensorboard"]))
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
@@ -339,35 +429,50 @@ def run_training(
         started, steps_at_start = time.time(), model.num_timesteps
         _say(verbose, f"training {algo} on {n_envs} env(s), {env_kwargs['obstacles']} obstacles, "
                       f"from {model.num_timesteps} to {steps} steps; run directory {run_dir}")  # fmt: skip
-        try:
-            if model.num_timesteps < steps:
+        reconnects = 0
+        while model.num_timesteps < steps:
+            try:
                 model.learn(
                     total_timesteps=steps - model.num_timesteps,
                     callback=[stats, checkpoints, progress],
                     reset_num_timesteps=False,
                 )
-        except (KeyboardInterrupt, ProtocolError) as exc:
-            progress.on_training_end()
-            saved = save(step_checkpoint_name(model.num_timesteps))
-            command = resume_command(
-                saved, steps, n_envs, connect, sim_ids, all_sims, zenoh_config, device, save_every
-            )
-            names = ", ".join(c.sim_id for c in clients if c.lost) or ", ".join(c.sim_id for c in clients)
-            at = f"at {model.num_timesteps} steps"
-            if isinstance(exc, KeyboardInterrupt):
-                reason, what = "interrupted", f"interrupted {at}"
-            elif isinstance(exc, (SimulatorLost, RequestTimeout)):
-                cause = "it stopped or crashed" if isinstance(exc, SimulatorLost) else "it stopped answering"
-                reason, what = "lost", f"lost the simulator {names} {at} ({cause})"
-            else:
-                reason, what = "error", f"the simulator {names} failed {at}: {exc}"
-            raise TrainingStopped(
-                reason, f"{what}; checkpoint saved to {saved}; resume with: {command}", saved, command
-            ) from None
-        except Exception:
-            progress.on_training_end()
-            print(f"unexpected error; checkpoint saved to {save(step_checkpoint_name(model.num_timesteps))}", flush=True)
-            raise
+                break
+            except (KeyboardInterrupt, ProtocolError) as exc:
+                progress.on_training_end()
+                saved = save(step_checkpoint_name(model.num_timesteps))
+                command = resume_command(
+                    saved, steps, n_envs, connect, sim_ids, all_sims, zenoh_config, device, save_every
+                )
+                names = sims.names
+                stop = _stopped(exc, names, model.num_timesteps, saved, command)
+                if not (reconnect and stop.reason == "lost"):
+                    raise stop from None
+                # --reconnect: wait for a simulator, then continue on a new environment.
+                where = "a new local simulator" if sims.local else f"a simulator at {sims.endpoint or zenoh_config}"
+                print(f"lost simulator {names} at {model.num_timesteps} steps; checkpoint saved at {saved}; "
+                      f"waiting up to {reconnect_timeout:g} s for {where} ...", flush=True)  # fmt: skip
+                lost_at = time.monotonic()
+                sims.close()
+                try:
+                    found, last_error = wait_for_simulators(open_sims, reconnect_timeout)
+                except KeyboardInterrupt:
+                    raise _stopped(KeyboardInterrupt(), "", model.num_timesteps, saved, command) from None
+                if found is None:
+                    waited = f"no simulator came back within {reconnect_timeout:g} s: {last_error}"
+                    raise _stopped(exc, names, model.num_timesteps, saved, command, waited) from None
+                sims = found
+                model.set_env(sims.env)  # SB3 resets the new environments on the next learn()
+                settings["simulators"] = [client.hello.get("simulator", {}) for client in sims.clients]
+                reconnects += 1
+                model.logger.record("fault/reconnects", reconnects)
+                print(f"reconnected to simulator {sims.names} at {sims.endpoint} after "
+                      f"{time.monotonic() - lost_at:.1f} s (reconnect {reconnects}); "
+                      f"continuing from {model.num_timesteps} steps", flush=True)  # fmt: skip
+            except Exception:
+                progress.on_training_end()
+                print(f"unexpected error; checkpoint saved to {save(step_checkpoint_name(model.num_timesteps))}", flush=True)
+                raise
 
         final = save(step_checkpoint_name(model.num_timesteps))
         model_path = save("model", run_dir / "model.zip")
@@ -395,6 +500,25 @@ def run_training(
         f"  settings:    {run_dir / 'settings.json'}",
     ]))  # fmt: skip
     return result
+
+
+def _stopped(
+    exc: BaseException, names: str, num_timesteps: int, saved: Path, command: str, waited: str = ""
+) -> TrainingStopped:
+    """
+    The :class:`TrainingStopped` for ``exc`` (Ctrl-C or a protocol error) raised while learning.
+
+    :param names: the simulators concerned; :param waited: why a reconnect gave up, if one was tried.
+    """
+    at = f"at {num_timesteps} steps"
+    if isinstance(exc, KeyboardInterrupt):
+        reason, what = "interrupted", f"interrupted {at}"
+    elif isinstance(exc, (SimulatorLost, RequestTimeout)):
+        cause = "it stopped or crashed" if isinstance(exc, SimulatorLost) else "it stopped answering"
+        reason, what = "lost", f"lost the simulator {names} {at} ({cause}{'; ' + waited if waited else ''})"
+    else:
+        reason, what = "error", f"the simulator {names} failed {at}: {exc}"
+    return TrainingStopped(reason, f"{what}; checkpoint saved to {saved}; resume with: {command}", saved, command)
 
 
 def _check_matches(stored: dict[str, Any], **given: Any) -> None:
