@@ -172,7 +172,7 @@ class PolicyAgent(Agent):
         """``model.predict`` on the batch."""
         kwargs: dict[str, Any] = {"deterministic": self.deterministic}
         if self._masked and "action_mask" in info:
-            kwargs["action_masks"] = info["action_mask"]
+            kwargs["action_masks"] = np.array(info["action_mask"], dtype=bool)  # decoded arrays are read-only
         if self._recurrent:
             actions, self._state = self.model.predict(obs, state=self._state, episode_start=self._starts, **kwargs)
         else:
