@@ -6,9 +6,13 @@ target: a reader never sees a half-written file, and a crash leaves the old file
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from pathlib import Path
+from typing import Any, Callable, TypeVar
+
+T = TypeVar("T")
 
 
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> Path:
@@ -35,3 +39,21 @@ def write_atomic(path: str | os.PathLike, data: bytes | str) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def read_json_lines(path: str | os.PathLike, parse: Callable[[Any], T], errors: tuple[type[Exception], ...] = (ValueError,)) -> list[T]:
+    """Read a JSON Lines file, one ``parse(json.loads(line))`` per non-blank line.
+
+    :param parse: builds one item from one decoded line; raises one of ``errors`` on a bad one.
+    :raises ValueError: naming the file and line of the first bad line.
+    """
+    items = []
+    with open(path, encoding="utf-8") as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            try:
+                items.append(parse(json.loads(line)))
+            except (json.JSONDecodeError, *errors) as exc:
+                raise ValueError(f"{path}:{number}: {exc}") from None
+    return items

@@ -20,7 +20,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
-from covrl.files import write_atomic
+from covrl.files import read_json_lines, write_atomic
 
 
 @dataclass
@@ -120,15 +120,7 @@ def read_trajectories(path: str | os.PathLike) -> list[Episode]:
 
     :raises ValueError: naming the file and line of the first bad episode.
     """
-    episodes = []
-    with open(path, encoding="utf-8") as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
-            try:
-                episodes.append(Episode.from_json(json.loads(line)))
-            except (json.JSONDecodeError, ValueError, TypeError, KeyError, IndexError) as exc:
-                raise ValueError(f"{path}:{number}: {exc}") from None
+    episodes = read_json_lines(path, Episode.from_json, (ValueError, TypeError, KeyError, IndexError))
     if not episodes:
         raise ValueError(f"{path} holds no episode; write one with covrl eval --trajectories {path}")
     return episodes

@@ -15,7 +15,7 @@ from typing import Iterable
 
 import numpy as np
 
-from covrl.files import write_atomic
+from covrl.files import read_json_lines, write_atomic
 
 MIN_SIZE = 2
 MAX_SIZE = 64
@@ -193,15 +193,7 @@ def read_scenarios(path: str | os.PathLike) -> list[Scenario]:
 
     :raises ValueError: naming the file and line of the first bad scenario.
     """
-    scenarios = []
-    with open(path, encoding="utf-8") as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
-            try:
-                scenarios.append(Scenario.from_dict(json.loads(line)))
-            except (json.JSONDecodeError, ValueError) as exc:
-                raise ValueError(f"{path}:{number}: {exc}") from None
+    scenarios = read_json_lines(path, Scenario.from_dict)
     if not scenarios:
         raise ValueError(f"{path} holds no scenario")
     return scenarios
