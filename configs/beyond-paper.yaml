@@ -1,6 +1,7 @@
 # Hyperparameters of the shipped beyond-the-paper planner (models/README.md):
 #   covrl train --algo maskable_ppo --observation egocentric --obstacles 0-10 \
-#               --n-envs 16 --steps 3000000 --config configs/beyond-paper.yaml --seed 0
+#               --n-envs 16 --steps 6000000 --config configs/beyond-paper.yaml --seed 0
+# (the shipped one ran to 3M steps, then was resumed to 6M: models/README.md has both commands)
 # The paper's Table 2 is the base; what changes, and why:
 n_steps: 256              # 16 envs x 256 = 4096 steps per rollout (the paper: 1 env x 2048)
 batch_size: 512           # larger minibatches: fewer, cheaper gradient steps on 2 CPU cores
