@@ -33,7 +33,7 @@ class ScenarioSet:
     paper: tuple[tuple[str, str], ...]  # (row label, "success / mean steps / coverage / redundancy / best")
 
 
-# The paper's final rows (Tables 4, 6 and 7; ../paper-facts in the project's notes).
+# The paper's final rows (its Tables 4, 6 and 7).
 SETS = (
     ScenarioSet(
         "open-100.jsonl",
