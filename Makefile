@@ -5,6 +5,8 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 DEMO_STEPS ?= 100000
+# PPO with the paper's settings is seed-sensitive this early: seed 2 learned by 100k steps here, a random seed may not.
+DEMO_SEED ?= 2
 DEMO_RUN := runs/demo-$(shell date +%Y%m%d-%H%M%S)
 
 .PHONY: install demo test bench clean
@@ -19,7 +21,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: install
-	$(BIN)/covrl train --algo ppo --obstacles 0 --steps $(DEMO_STEPS) --out $(DEMO_RUN)
+	$(BIN)/covrl train --algo ppo --obstacles 0 --steps $(DEMO_STEPS) --seed $(DEMO_SEED) --out $(DEMO_RUN)
 	$(BIN)/covrl eval --model $(DEMO_RUN)/model.zip --scenarios scenarios/open-100.jsonl
 
 test: install
