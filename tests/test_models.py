@@ -1,0 +1,29 @@
+"""The shipped models load with the settings they carry and still cover what they covered."""
+
+from __future__ import annotations
+
+import pytest
+
+from conftest import REPO_ROOT
+from evaluation.evaluate_cmd import load_model_agent
+from evaluation.runner import evaluate
+from sim_server.in_process import InProcessSession
+from sim_server.layouts import read_scenarios
+
+MODELS = sorted((REPO_ROOT / "models").glob("*.zip"))
+
+
+@pytest.mark.parametrize("path", MODELS, ids=[p.stem for p in MODELS])
+def test_shipped_model_carries_its_environment_settings(path):
+    agent = load_model_agent(path)
+    assert agent.observation in ("paper", "egocentric")
+    assert agent.reward == "paper"
+
+
+def test_the_egocentric_planner_covers_open_and_obstacle_layouts_without_collisions():
+    agent = load_model_agent(REPO_ROOT / "models" / "egocentric-maskable.zip", deterministic=True)
+    for name in ("open-100.jsonl", "obstacles5-100.jsonl"):
+        scenarios = read_scenarios(REPO_ROOT / "scenarios" / name)[:10]
+        episodes = evaluate(lambda s: InProcessSession(**s), agent, scenarios, num_envs=10).episodes
+        assert not any(e.collided for e in episodes), name
+        assert sum(e.success for e in episodes) >= 9, name  # RESULTS.md: 100% and 94% over the sets
