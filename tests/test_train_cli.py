@@ -37,6 +37,18 @@ def start_covrl_train(*args: str) -> subprocess.Popen:
     return subprocess.Popen([*TRAIN, *args], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def communicate(process: subprocess.Popen, timeout: float = 60) -> tuple[str, str]:
+    """``process.communicate(timeout)``; on a timeout, fail with the stuck trainer's thread stacks."""
+    try:
+        return process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.send_signal(signal.SIGUSR1)  # covrl train dumps its threads' stacks (faulthandler)
+        time.sleep(2)
+        process.kill()
+        out, err = process.communicate()
+        raise AssertionError(f"covrl train did not end within {timeout} s; its output:\n{out[-3000:]}\n{err[-6000:]}") from None
+
+
 def wait_for_file(pattern_dir: Path, pattern: str, process: subprocess.Popen, timeout: float = RUN_TIMEOUT) -> Path:
     """Wait until a file matching ``pattern`` appears in ``pattern_dir`` while ``process`` runs."""
     deadline = time.monotonic() + timeout
@@ -95,7 +107,7 @@ def test_a2c_run_interrupted_by_ctrl_c_prints_a_resume_command_that_works(sim_se
     )  # fmt: skip
     wait_for_file(run / "checkpoints", "step_*.zip", process)
     process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=60)
+    _, stderr = communicate(process)
     assert process.returncode == 130, stderr
     assert "Traceback" not in stderr, stderr
     line = next(line for line in stderr.splitlines() if "resume with: " in line)
@@ -122,7 +134,7 @@ def test_simulator_killed_mid_run_saves_a_checkpoint_and_says_how_to_resume(star
     )  # fmt: skip
     wait_for_file(run / "checkpoints", "step_*.zip", process)
     sim.process.kill()
-    _, stderr = process.communicate(timeout=60)
+    _, stderr = communicate(process)
     assert process.returncode == 2, stderr
     assert_one_line_error(stderr, f"lost the simulator {sim.sim_id}", "checkpoint saved to", "resume with: covrl train --resume")
     checkpoint = Path(stderr.split("checkpoint saved to ")[1].split(";")[0])

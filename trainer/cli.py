@@ -8,6 +8,7 @@ invalid arguments) are printed as one line without a traceback, with exit code 2
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import signal
 import sys
 
@@ -103,6 +104,8 @@ def main(args: argparse.Namespace) -> int:
 
     # `kill` / `docker stop` (SIGTERM) stop training like Ctrl-C: checkpoint, resume command.
     signal.signal(signal.SIGTERM, _interrupt)
+    # `kill -USR1 <pid>` prints every thread's stack to stderr: to see where a stuck run waits.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     try:
         run_training(
             algo=args.algo,
