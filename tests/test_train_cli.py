@@ -32,9 +32,20 @@ def covrl_train(*args: str, timeout: float = RUN_TIMEOUT) -> subprocess.Complete
     return subprocess.run([*TRAIN, *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
 
 
+def _as_foreground() -> None:
+    """In the child: take Ctrl-C's default action, as a trainer run from a terminal does.
+
+    A test suite started in the background of a non-interactive shell (as CI may be) inherits an
+    ignored SIGINT, and so would the trainer: it would never see the test's Ctrl-C.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_covrl_train(*args: str) -> subprocess.Popen:
     """Start ``covrl train ARGS`` in the background (text output on pipes)."""
-    return subprocess.Popen([*TRAIN, *args], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [*TRAIN, *args], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_as_foreground
+    )
 
 
 def communicate(process: subprocess.Popen, timeout: float = 60) -> tuple[str, str]:
