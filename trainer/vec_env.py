@@ -256,9 +256,12 @@ class RemoteVecEnv(VecEnv):
     def _remember_masks(self, replies: list[dict]) -> None:
         for offset, session, reply in zip(self.offsets, self.sessions, replies):
             mask = reply["info"].get("action_mask")
-            if mask is not None:
-                index = np.asarray(reply.get("index", np.arange(session.num_envs)), dtype=np.int64)
-                self._masks[offset + index] = mask
+            if mask is None:
+                continue
+            if "index" in reply:  # a reset reply names the environments it reset
+                self._masks[offset + np.asarray(reply["index"], dtype=np.int64)] = mask
+            else:  # a step reply covers the whole session
+                self._masks[offset : offset + session.num_envs] = mask
 
     def _concat(self, parts: list[np.ndarray]) -> np.ndarray:
         dtype = self.observation_space.dtype
