@@ -21,7 +21,7 @@ the state it leads to gives the rest of its own run), and usually much better.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Iterator, Sequence
 
 from evaluation.bitgrid import BitGrid
 from evaluation.robot_map import RobotMap
@@ -187,15 +187,38 @@ class RolloutPlanner:
 
     def act(self, robot: RobotMap) -> int:
         """The next action for ``robot`` (0 east, 1 west, 2 north, 3 south); never a collision."""
-        grid, uncovered, passable = self.grid, robot.uncovered, robot.passable
         best_action, best_key = None, None
+        for action, cost, gain in self._candidates(robot):
+            if best_key is None or (cost, -gain) < best_key:
+                best_action, best_key = action, (cost, -gain)
+        return best_action if best_action is not None else robot.safe_moves()[0]
+
+    def best_moves(self, robot: RobotMap) -> list[int]:
+        """Every safe move whose simulated coverage is the shortest, in action order.
+
+        :meth:`act` picks one of them (the one that uncovers most now); any of them is as good
+        by the rollout's own measure, which makes them the labels of an imitation learner.
+        """
+        candidates = list(self._candidates(robot))
+        if not candidates:
+            return robot.safe_moves()[:1]
+        shortest = min(cost for _, cost, _ in candidates)
+        return sorted(action for action, cost, _ in candidates if cost == shortest)
+
+    def _candidates(self, robot: RobotMap) -> Iterator[tuple[int, int, int]]:
+        """``(action, simulated moves to full coverage, cells it uncovers now)`` of the useful safe moves.
+
+        Simulations longer than the best found so far are cut short, so a move is left out
+        only when it is worse than one yielded before it (ties are always yielded).
+        """
+        grid, uncovered, passable = self.grid, robot.uncovered, robot.passable
+        best = None
         for action in robot.safe_moves():
             cell = _landing(grid, robot, action)
             if cell == robot.position and not grid.window[cell] & uncovered:
                 continue  # a move off the grid that uncovers nothing is a wasted step
             rest = uncovered & ~grid.window[cell]
-            # Simulations longer than the best found so far are cut short (ties still count).
-            limit = None if best_key is None else best_key[0] - 1
+            limit = None if best is None else best - 1
             shortest = None
             for policy in self.base_policies:
                 cost = policy.cost(cell, rest, passable, limit)
@@ -203,10 +226,8 @@ class RolloutPlanner:
                     shortest = limit = cost
             if shortest is None:
                 continue
-            key = (1 + shortest, -(uncovered & grid.window[cell]).bit_count())
-            if best_key is None or key < best_key:
-                best_action, best_key = action, key
-        return best_action if best_action is not None else robot.safe_moves()[0]
+            best = 1 + shortest if best is None else min(best, 1 + shortest)
+            yield action, 1 + shortest, (uncovered & grid.window[cell]).bit_count()
 
 
 def _landing(grid: BitGrid, robot: RobotMap, action: int) -> int:

@@ -69,7 +69,7 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
         scenarios = read_scenarios(scenarios_dir / scenario_set.file)
         agents = [make_agent("random"), make_agent("rollout")]
         for path in models:
-            agents.append(load_model_agent(path, name=f"{path.stem} (sampled)"))
+            agents.append(load_model_agent(path, deterministic=False, name=f"{path.stem} (sampled)"))
             agents.append(load_model_agent(path, deterministic=True, name=f"{path.stem} (most likely action)"))
         evaluations = run_agents(agents, scenarios, num_envs=num_envs)
         summaries, best = [], None

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
+
 from evaluation.bitgrid import BitGrid
 from sim_server.physics import RAY_DIRECTIONS
 
@@ -39,6 +41,27 @@ class RobotMap:
             self.covered = grid.window[self.position] & ~self.obstacles
         else:
             self.covered = 1 << self.position
+
+    @classmethod
+    def from_memory(cls, grid: BitGrid, position: Sequence[int], covered: np.ndarray, obstacles: np.ndarray) -> "RobotMap":
+        """The map of a robot at ``position`` that remembers ``covered`` cells and seen ``obstacles``.
+
+        This is all an ``egocentric`` observation holds (see
+        :func:`sim_server.observations.egocentric_memory`); the planners need nothing more, since
+        they treat every cell not known to hold an obstacle as free.
+
+        :param grid: the grid geometry.
+        :param position: the robot's cell ``(x, y)``.
+        :param covered: boolean grid ``(height, width)``, indexed ``[y, x]``.
+        :param obstacles: boolean grid ``(height, width)``, indexed ``[y, x]``.
+        """
+        robot = cls.__new__(cls)
+        robot.grid = grid
+        robot.position = grid.cell(int(position[0]), int(position[1]))
+        robot.covered = _mask(covered)
+        robot.obstacles = _mask(obstacles)
+        robot.free = robot.covered | 1 << robot.position
+        return robot
 
     def moved(self, position: Sequence[int], rays: Sequence[float]) -> None:
         """Record a step that did not collide: the robot is now at ``position`` and read ``rays``.
@@ -77,3 +100,8 @@ class RobotMap:
         """Actions that cannot collide: moves onto a known free cell, and moves off the grid (which stay put)."""
         neighbours = self.grid.neighbour[self.position]
         return [a for a, cell in enumerate(neighbours) if cell is None or not (self.obstacles >> cell) & 1]
+
+
+def _mask(cells: np.ndarray) -> int:
+    """Bit mask of a boolean grid ``[y, x]`` (bit ``y * width + x``)."""
+    return int.from_bytes(np.packbits(np.asarray(cells, dtype=bool).reshape(-1), bitorder="little").tobytes(), "little")

@@ -85,4 +85,34 @@ class EgocentricObservation:
         return planes.reshape(len(index), -1)
 
 
+def egocentric_memory(obs: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read the robot's memory back out of ``egocentric`` observations (the inverse of its ``build``).
+
+    :param obs: observations ``(k, 3 * (2*height - 1) * (2*width - 1))`` (or one, unbatched).
+    :param width: grid width in cells.
+    :param height: grid height in cells.
+    :return: ``(position, covered, obstacles)``: the robot's cells ``(k, 2)`` as ``(x, y)``, and
+        its covered cells and seen obstacles as boolean grids ``(k, height, width)`` indexed ``[y, x]``.
+    :raises ValueError: when ``obs`` does not have the size of that grid's window.
+    """
+    rows, cols = 2 * height - 1, 2 * width - 1
+    obs = np.asarray(obs)
+    batch = obs.reshape(-1, obs.shape[-1]) if obs.ndim else obs.reshape(1, -1)
+    if batch.shape[-1] != 3 * rows * cols:
+        raise ValueError(
+            f"an egocentric observation of a {width}x{height} grid has {3 * rows * cols} values, got {batch.shape[-1]}"
+        )
+    planes = batch.reshape(-1, 3, rows, cols) >= 0.5
+    # The window's centre is the robot; the first row (column) inside the grid is y = 0 (x = 0).
+    first_row = np.argmax(~planes[:, 2].all(axis=2), axis=1)
+    first_col = np.argmax(~planes[:, 2].all(axis=1), axis=1)
+    position = np.stack([width - 1 - first_col, height - 1 - first_row], axis=1)
+    ys = first_row[:, None] + np.arange(height)[None, :]
+    xs = first_col[:, None] + np.arange(width)[None, :]
+    env = np.arange(len(planes))[:, None, None]
+    covered = planes[env, 0, ys[:, :, None], xs[:, None, :]]
+    obstacles = planes[env, 1, ys[:, :, None], xs[:, None, :]]
+    return position, covered, obstacles
+
+
 OBSERVATIONS = {preset.name: preset for preset in (PaperObservation(), EgocentricObservation())}

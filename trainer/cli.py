@@ -11,6 +11,7 @@ import argparse
 import faulthandler
 import signal
 import sys
+from typing import Callable
 
 
 def _positive_int(text: str) -> int:
@@ -87,6 +88,107 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--reconnect-timeout", type=float, default=120.0, metavar="S",
                         help="seconds to wait for a simulator with --reconnect before stopping (default 120)")
     parser.set_defaults(func=main)  # fmt: skip
+    _register_imitate(subparsers)
+
+
+def _register_imitate(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "imitate",
+        help="train a MaskablePPO policy by imitating the rollout planner (DAgger)",
+        description="DAgger on the rollout planner: the planner reads its map out of the egocentric "
+        "observation the policy sees, labels every visited state with its best moves, and the policy "
+        "is fitted to them after each round. Writes a checkpoint that covrl eval evaluates and "
+        "covrl train --resume fine-tunes with MaskablePPO. Without --connect a local simulator is started.",
+    )
+    parser.add_argument("--steps", type=_positive_int, default=400_000, metavar="N",
+                        help="environment steps over all rounds (default %(default)s)")
+    parser.add_argument("--rounds", type=_positive_int, default=4, metavar="N",
+                        help="DAgger rounds; the planner plays the first, the policy the rest (default %(default)s)")
+    parser.add_argument("--n-envs", type=_positive_int, default=64, metavar="N",
+                        help="environments stepped together (default %(default)s)")
+    parser.add_argument("--obstacles", type=_obstacles, default=[0, 10], metavar="K",
+                        help="obstacles per layout, or LOW-HIGH drawn per layout (default 0-10)")
+    parser.add_argument("--epochs", type=_positive_int, default=8, metavar="N",
+                        help="passes over all kept states after each round (default %(default)s)")
+    parser.add_argument("--teacher", choices=["rollout", "privileged"], default="rollout",
+                        help="rollout: the planner on the robot's own map (default); privileged: the planner on "
+                        "the true layout, which the policy never sees")
+    parser.add_argument("--noise", type=float, default=0.2, metavar="P",
+                        help="chance of a random safe move instead of the planner's in the first round (default %(default)s)")
+    parser.add_argument("--batch-size", type=_positive_int, default=512, metavar="N",
+                        help="states per gradient step (default %(default)s)")
+    parser.add_argument("--lr", type=float, default=1e-3, metavar="RATE", help="Adam step size (default %(default)s)")
+    parser.add_argument("--config", metavar="FILE",
+                        help="YAML MaskablePPO hyperparameters: the network, and the PPO phase of a later --resume")
+    parser.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                        help="hyperparameter override, e.g. --set policy_kwargs.net_arch=[512,512]")
+    parser.add_argument("--connect", metavar="ENDPOINT", help="Zenoh endpoint of a running simulator (default: start one)")
+    parser.add_argument("--sim", metavar="ID", action="append", help="id of the simulator to use (repeatable)")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration to reach --connect")
+    parser.add_argument("--seed", type=int, metavar="S", help="seed of the layouts and the network (default: random)")
+    parser.add_argument("--out", metavar="DIR", help="run directory (default runs/imitation-<K>obs-<timestamp>)")
+    parser.set_defaults(func=imitate_main)  # fmt: skip
+
+
+def imitate_main(args: argparse.Namespace) -> int:
+    """
+    Run ``covrl imitate`` with parsed arguments.
+
+    :return: the exit code: 0 done, 2 an error the user can act on, 130 interrupted (the policy
+        fitted so far is saved).
+    """
+    from trainer.imitation import run_imitation
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    return _exit_code(
+        "imitate",
+        lambda: run_imitation(
+            steps=args.steps,
+            rounds=args.rounds,
+            n_envs=args.n_envs,
+            obstacles=args.obstacles,
+            epochs=args.epochs,
+            noise=args.noise,
+            teacher_name=args.teacher,
+            batch_size=args.batch_size,
+            learning_rate=args.lr,
+            config=args.config,
+            overrides=args.overrides,
+            connect=args.connect,
+            sim_id=args.sim,
+            zenoh_config=args.zenoh_config,
+            seed=args.seed,
+            out=args.out,
+        ),
+    )
+
+
+def _exit_code(command: str, run: Callable[[], object]) -> int:
+    """Run ``run()`` and turn the errors a user can act on into one line on stderr and an exit code.
+
+    :return: 0 done, 2 an error the user can act on, 130 interrupted.
+    """
+    from protocol.errors import ProtocolError
+    from trainer.hyperparams import HyperparamError
+    from trainer.local_sim import SimulatorStartError
+    from trainer.train import TrainingStopped, UsageError
+
+    try:
+        run()
+    except TrainingStopped as exc:
+        print(f"covrl {command}: {'' if exc.reason == 'interrupted' else 'error: '}{exc}", file=sys.stderr)
+        return 130 if exc.reason == "interrupted" else 2
+    except ProtocolError as exc:  # unreachable, version_mismatch, invalid_settings, ...
+        print(f"covrl {command}: error: {exc.message}", file=sys.stderr)
+        return 2
+    except (UsageError, HyperparamError, SimulatorStartError, ValueError) as exc:
+        print(f"covrl {command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"covrl {command}: interrupted before training started; nothing to save", file=sys.stderr)
+        return 130
+    return 0
 
 
 def main(args: argparse.Namespace) -> int:
@@ -97,17 +199,15 @@ def main(args: argparse.Namespace) -> int:
     :return: the exit code: 0 done, 2 an error the user can act on, 130 interrupted.
     """
     # Imported here so that `covrl --help` and the simulator commands do not load torch.
-    from protocol.errors import ProtocolError
-    from trainer.hyperparams import HyperparamError
-    from trainer.local_sim import SimulatorStartError
-    from trainer.train import TrainingStopped, UsageError, run_training
+    from trainer.train import run_training
 
     # `kill` / `docker stop` (SIGTERM) stop training like Ctrl-C: checkpoint, resume command.
     signal.signal(signal.SIGTERM, _interrupt)
     # `kill -USR1 <pid>` prints every thread's stack to stderr: to see where a stuck run waits.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
-    try:
-        run_training(
+    return _exit_code(
+        "train",
+        lambda: run_training(
             algo=args.algo,
             obstacles=args.obstacles,
             steps=args.steps,
@@ -126,17 +226,5 @@ def main(args: argparse.Namespace) -> int:
             observation=args.observation,
             reconnect=args.reconnect,
             reconnect_timeout=args.reconnect_timeout,
-        )
-    except TrainingStopped as exc:
-        print(f"covrl train: {'' if exc.reason == 'interrupted' else 'error: '}{exc}", file=sys.stderr)
-        return 130 if exc.reason == "interrupted" else 2
-    except ProtocolError as exc:  # unreachable, version_mismatch, invalid_settings, ...
-        print(f"covrl train: error: {exc.message}", file=sys.stderr)
-        return 2
-    except (UsageError, HyperparamError, SimulatorStartError, ValueError) as exc:
-        print(f"covrl train: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("covrl train: interrupted before training started; nothing to save", file=sys.stderr)
-        return 130
-    return 0
+        ),
+    )

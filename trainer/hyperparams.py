@@ -191,6 +191,28 @@ def resolve_hyperparams(
     return params
 
 
+def model_kwargs(hyperparams: dict[str, Any]) -> dict[str, Any]:
+    """
+    The SB3 constructor's keyword arguments for ``hyperparams``: a copy, with a feature
+    extractor given by name (``policy_kwargs: {features_extractor_class: frontier_distance}``,
+    see :data:`trainer.networks.FEATURES_EXTRACTORS`) replaced by its class.
+
+    :raises HyperparamError: for a name that is not one of them.
+    """
+    from trainer.networks import FEATURES_EXTRACTORS
+
+    kwargs = copy.deepcopy(hyperparams)  # SB3 writes into policy_kwargs; the settings stay JSON
+    policy_kwargs = kwargs.get("policy_kwargs") or {}
+    name = policy_kwargs.get("features_extractor_class")
+    if isinstance(name, str):
+        if name not in FEATURES_EXTRACTORS:
+            raise HyperparamError(
+                f"unknown features_extractor_class {name!r}: choose one of {', '.join(FEATURES_EXTRACTORS)}"
+            )
+        policy_kwargs["features_extractor_class"] = FEATURES_EXTRACTORS[name]
+    return kwargs
+
+
 def _coerce(algo: str, key: str, value: Any, default: Any) -> Any:
     if default is None:
         return value  # not one of the paper's keys: SB3 checks it

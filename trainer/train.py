@@ -17,7 +17,6 @@ Read top to bottom, :func:`run_training`:
 from __future__ import annotations
 
 import contextlib
-import copy
 import json
 import os
 import shlex
@@ -44,7 +43,7 @@ from trainer.callbacks import (
 )
 from covrl.files import write_atomic
 from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint
-from trainer.hyperparams import algorithm_class, resolve_hyperparams
+from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
 from trainer.local_sim import LocalSimulator, SimulatorStartError
 from trainer.remote_env import env_settings
 from trainer.vec_env import RemoteVecEnv
@@ -85,6 +84,10 @@ class TrainResult:
     ep_len_mean: float = float("nan")
     success_rate: float = float("nan")
     coverage_rate: float = float("nan")
+
+
+# Checkpoint settings a resumed run keeps: how the policy was started, how to evaluate it.
+_CARRIED_SETTINGS = ("imitation", "deterministic")
 
 
 def default_steps(obstacles: int | list[int]) -> int:
@@ -387,6 +390,8 @@ def run_training(
         "save_every": save_every,
         "protocol": PROTOCOL_VERSION,
     }
+    if resume is not None:  # what earlier phases recorded (covrl imitate's) stays with the run
+        settings.update({key: stored[key] for key in _CARRIED_SETTINGS if key in stored})
 
     if "OMP_NUM_THREADS" not in os.environ:
         # A 64-64 MLP is fastest on one thread, and the simulator process needs a core of its own:
@@ -414,7 +419,7 @@ def run_training(
                 model.set_random_seed(seed)
         else:
             # A copy: SB3 writes into policy_kwargs (A2C adds its optimizer class), settings stay JSON.
-            model = cls("MlpPolicy", sims.env, seed=seed, device=device, verbose=0, **copy.deepcopy(hyperparams))
+            model = cls("MlpPolicy", sims.env, seed=seed, device=device, verbose=0, **model_kwargs(hyperparams))
         run_dir.mkdir(parents=True, exist_ok=True)
         model.set_logger(configure(str(run_dir / "tb"), ["stdout", "tensorboard"] if verbose else ["tensorboard"]))
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())

@@ -1,0 +1,158 @@
+"""Imitation of the rollout planner: the teacher reads its map from the student's observation, DAgger trains."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import REPO_ROOT
+from evaluation.bitgrid import bit_grid
+from evaluation.planner import RolloutPlanner
+from evaluation.robot_map import RobotMap
+from sim_server.in_process import InProcessSession
+from sim_server.observations import egocentric_memory
+from trainer.checkpoints import load_policy, read_settings
+
+def covrl(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "covrl", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def test_the_robots_map_read_from_egocentric_observations_is_the_map_it_builds_from_its_rays():
+    # Width and height differ, so that a swapped axis cannot pass.
+    width, height, n = 7, 5, 6
+    session = InProcessSession(num_envs=n, width=width, height=height, obstacles=[0, 8],
+                               observation="egocentric", seed=3, autoreset=True)  # fmt: skip
+    world, grid = session.world, bit_grid(width, height)
+    obs = session.reset(seed=3)["obs"]
+    robots = [RobotMap(grid, world.position[i], world.sensors[i]) for i in range(n)]
+    rng = np.random.default_rng(0)
+    planner = RolloutPlanner(grid)
+    checked = episodes = 0
+    for _ in range(150):
+        position, covered, obstacles = egocentric_memory(obs, width, height)
+        actions = []
+        for i in range(n):
+            read = RobotMap.from_memory(grid, position[i], covered[i], obstacles[i])
+            built = robots[i]
+            assert (read.position, read.covered, read.obstacles) == (built.position, built.covered, built.obstacles)
+            checked += 1
+            # Mostly the planner's moves (long episodes that complete), sometimes a random safe one.
+            actions.append(planner.act(read) if rng.random() < 0.8 else int(rng.choice(built.safe_moves())))
+        reply = session.step(np.array(actions))
+        obs = reply["obs"]
+        done = np.asarray(reply["terminated"]) | np.asarray(reply["truncated"])
+        episodes += int(done.sum())
+        for i in range(n):
+            if done[i]:
+                robots[i] = RobotMap(grid, world.position[i], world.sensors[i])
+            else:
+                robots[i].moved(world.position[i], world.sensors[i])
+    assert checked == 150 * n and episodes >= n  # new episodes (autoreset) were checked too
+
+
+def test_egocentric_memory_refuses_an_observation_of_another_grid_size():
+    with pytest.raises(ValueError, match="9x9 grid has 867 values, got 11"):
+        egocentric_memory(np.zeros((2, 11), np.float32), 9, 9)
+
+
+def test_best_moves_holds_the_move_the_planner_takes_and_only_moves_of_equal_simulated_cost():
+    grid = bit_grid(9, 9)
+    planner = RolloutPlanner(grid)
+    session = InProcessSession(num_envs=8, obstacles=[0, 10], observation="egocentric", seed=11, autoreset=True)
+    obs = session.reset(seed=11)["obs"]
+    several = 0
+    for _ in range(60):
+        position, covered, obstacles = egocentric_memory(obs, 9, 9)
+        actions = []
+        for i in range(8):
+            robot = RobotMap.from_memory(grid, position[i], covered[i], obstacles[i])
+            best = planner.best_moves(robot)
+            assert planner.act(robot) in best
+            assert set(best) <= set(robot.safe_moves())
+            costs = {action: cost for action, cost, _ in planner._candidates(robot)}
+            assert {costs[a] for a in best} == {min(costs.values())}
+            several += len(best) > 1
+            actions.append(best[-1])  # the last of the ties: another path than act's
+        obs = session.step(np.array(actions))["obs"]
+    assert several > 0  # ties happen, so the labels are sets
+
+
+def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_train_resume_take(tmp_path):
+    run = tmp_path / "imitation"
+    done = covrl("imitate", "--steps", "6400", "--rounds", "2", "--n-envs", "16", "--epochs", "6",
+                 "--seed", "0", "--out", str(run))  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "round 2/2: 6400 steps" in done.stdout
+    settings = read_settings(run / "model.zip")
+    assert settings["algo"] == "maskable_ppo" and settings["env"]["observation"] == "egocentric"
+    assert settings["deterministic"] is True and settings["num_timesteps"] == 6400
+    first, second = settings["imitation"]["history"]
+    assert first["agreement"] < 1.0  # the first round's random safe moves (noise 0.2) are not the teacher's
+    assert first["success"] > 0.9  # the teacher covers its layouts
+    # After one fit on 3200 labelled states the student already takes one of the teacher's best
+    # moves far more often than a random safe move would (about 0.4 of the time).
+    assert second["agreement"] > 0.55, second
+    # covrl eval takes the checkpoint as it is (most likely moves, as the checkpoint says).
+    scenarios = REPO_ROOT / "scenarios" / "obstacles5-100.jsonl"
+    evaluated = covrl("eval", "--model", str(run / "model.zip"), "--scenarios", str(scenarios), "--num-envs", "100")
+    assert evaluated.returncode == 0, evaluated.stderr
+    row = next(line for line in evaluated.stdout.splitlines() if line.startswith(str(run)))
+    assert int(row.split()[-1]) == 0  # no collisions: the mask
+    # covrl train --resume continues it with MaskablePPO, and keeps how it was started.
+    resumed = covrl("train", "--resume", str(run / "model.zip"), "--steps", str(6400 + 4096), "--n-envs", "16")
+    assert resumed.returncode == 0, resumed.stderr
+    model, after = load_policy(run / "model.zip")
+    assert model.num_timesteps >= 6400 + 4096
+    assert after["imitation"] == settings["imitation"] and after["deterministic"] is True
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--noise", "1.5"], "--noise 1.5: expected a probability in [0, 1]"),
+        (["--steps", "10", "--rounds", "2", "--n-envs", "8"], "less than one step per environment and round"),
+        (["--obstacles", "5-2"], "expected a count K or a range LOW-HIGH"),
+        (["--set", "no_such_key=1"], "no_such_key"),
+    ],
+)
+def test_covrl_imitate_refuses_bad_arguments_with_a_message_naming_them(tmp_path, args, message):
+    done = covrl("imitate", "--out", str(tmp_path / "run"), *args, timeout=60)
+    assert done.returncode == 2
+    assert message in done.stderr
+    assert not (tmp_path / "run").exists()  # nothing half-written
+
+
+def test_covrl_imitate_will_not_overwrite_a_run(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "settings.json").write_text("{}")
+    done = covrl("imitate", "--out", str(tmp_path / "run"), timeout=60)
+    assert done.returncode == 2 and "already holds a run" in done.stderr
+    assert (tmp_path / "run" / "settings.json").read_text() == "{}"
+
+
+def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_path):
+    run = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "covrl", "imitate", "--steps", "400000", "--rounds", "50", "--n-envs", "8",
+         "--epochs", "1", "--seed", "0", "--out", str(run)],
+        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as from a terminal
+    )  # fmt: skip
+    try:
+        for line in process.stdout:
+            if line.startswith("round 1/50"):
+                break
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 130, err
+    assert "interrupted in round" in err and "covrl train --resume" in err
+    saved = sorted((run / "checkpoints").glob("imitation_*_steps.zip"))
+    assert len(saved) == 1
+    model, settings = load_policy(saved[0])
+    assert len(settings["imitation"]["history"]) >= 1 and model.num_timesteps >= 8000

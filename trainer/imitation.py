@@ -1,0 +1,371 @@
+"""Imitation of a classical planner (DAgger): a learned planner's fast start.
+
+The student is the very policy ``covrl train --algo maskable_ppo`` trains (SB3's
+``MaskablePPO`` with its ``MlpPolicy``), on the ``egocentric`` observation, stepping remote
+simulators through :class:`~trainer.vec_env.RemoteVecEnv` like any training run. The teacher
+is the project's ``rollout`` planner (:class:`evaluation.planner.RolloutPlanner`), and it sees
+exactly what the student sees: its map is read back out of the student's observation
+(:func:`sim_server.observations.egocentric_memory`), so the student can, in principle, imitate
+it perfectly and the result stays map-less.
+
+DAgger (Ross et al., 2011), one round after another:
+
+1. play ``steps_per_round`` environment steps: the teacher's moves in the first round, the
+   student's own (most likely, masked) moves afterwards, so that later rounds visit the states
+   the student's own mistakes lead to;
+2. label every visited state with *all* the moves the teacher rates best (the rollout's
+   shortest simulated coverage; there are often ties), and keep every round's states;
+3. fit the actor on all of them, maximising the probability the masked policy gives to the
+   set of best moves, and the critic on the discounted returns of the episodes played.
+
+The result is an ordinary covrl checkpoint: ``covrl eval --model`` evaluates it, and
+``covrl train --resume`` continues it with MaskablePPO on the real reward (the hyperparameters
+stored in it are those of that PPO phase).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from covrl.files import write_atomic
+from evaluation.bitgrid import bit_grid
+from evaluation.planner import RolloutPlanner
+from evaluation.robot_map import RobotMap
+from protocol.errors import ProtocolError
+from protocol.version import PROTOCOL_VERSION
+from sim_server.observations import egocentric_memory
+from trainer.checkpoints import save_checkpoint
+from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
+from trainer.remote_env import Obstacles, env_settings
+from trainer.train import TrainingStopped, UsageError, default_run_dir, open_simulators
+
+
+TEACHERS = ("rollout", "privileged")
+
+
+@dataclass
+class ImitationResult:
+    """What :func:`run_imitation` produced.
+
+    :param run_dir: the run directory.
+    :param model_path: the final checkpoint (``<run_dir>/model.zip``).
+    :param num_timesteps: environment steps played in all rounds.
+    :param wall_time: seconds from the first step to the last save.
+    :param rounds: per round: states kept so far, the student's agreement with the teacher
+        (on the round's own states, before fitting them), and its episodes' success rate and
+        mean length (the first round: the teacher's).
+    """
+
+    run_dir: Path
+    model_path: Path
+    num_timesteps: int
+    wall_time: float
+    rounds: list[dict[str, float]]
+
+
+class RolloutTeacher:
+    """The ``rollout`` planner, reading its map out of ``egocentric`` observations.
+
+    :param width: grid width in cells.
+    :param height: grid height in cells.
+    :param privileged: give the planner the true layout of each episode (the obstacles the
+        robot has not seen yet too) instead of only what the observation holds. The student
+        still sees only its observation: it learns which move is best on average over the
+        layouts that fit what it has seen ("learning by cheating", Chen et al., 2019).
+    """
+
+    def __init__(self, width: int, height: int, privileged: bool = False) -> None:
+        self.width, self.height = width, height
+        self.privileged = privileged
+        self.grid = bit_grid(width, height)
+        self.planner = RolloutPlanner(self.grid)
+
+    def best_moves(self, obs: np.ndarray, layouts: list[dict[str, Any] | None] | None = None) -> np.ndarray:
+        """Boolean ``(k, 4)``: the moves the planner rates best in each of the ``k`` observations.
+
+        :param layouts: the Scenario map of each observation's episode (needed when privileged).
+        """
+        position, covered, obstacles = egocentric_memory(obs, self.width, self.height)
+        if self.privileged:
+            if layouts is None or any(layout is None for layout in layouts):
+                raise ValueError("a privileged teacher needs the layout of every episode")
+            obstacles = np.zeros_like(obstacles)
+            for i, layout in enumerate(layouts):
+                for x, y in layout["obstacles"]:
+                    obstacles[i, y, x] = True
+        labels = np.zeros((len(position), 4), dtype=bool)
+        for i in range(len(position)):
+            robot = RobotMap.from_memory(self.grid, position[i], covered[i], obstacles[i])
+            labels[i, self.planner.best_moves(robot)] = True
+        return labels
+
+
+def run_imitation(
+    steps: int = 400_000,
+    rounds: int = 4,
+    n_envs: int = 64,
+    obstacles: Obstacles = (0, 10),
+    epochs: int = 8,
+    noise: float = 0.2,
+    teacher_name: str = "rollout",
+    batch_size: int = 512,
+    learning_rate: float = 1e-3,
+    config: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    connect: str | None = None,
+    sim_id: str | list[str] | None = None,
+    zenoh_config: str | None = None,
+    seed: int | None = None,
+    out: str | Path | None = None,
+    verbose: int = 1,
+) -> ImitationResult:
+    """
+    Train a MaskablePPO policy by DAgger on the ``rollout`` planner (see the module docstring).
+
+    :param steps: environment steps over all rounds (labelled states kept for the fit).
+    :param rounds: DAgger rounds; the first is played by the teacher, the rest by the student.
+    :param n_envs: environments stepped together.
+    :param obstacles: obstacles per layout, or ``[low, high]`` drawn per layout.
+    :param epochs: passes over all states kept so far, after each round.
+    :param teacher_name: ``"rollout"`` (the planner on the robot's own map) or ``"privileged"``
+        (the planner on the true layout; see :class:`RolloutTeacher`).
+    :param noise: in the first round, the chance of a random safe move instead of the teacher's.
+    :param batch_size: states per gradient step.
+    :param learning_rate: Adam's step size for the fit.
+    :param config: YAML hyperparameters of MaskablePPO (network, and the PPO phase that may follow).
+    :param overrides: ``key=value`` hyperparameter overrides, applied after ``config``.
+    :param connect: Zenoh endpoint of a running simulator (``None``: start a local one).
+    :param sim_id: the simulator(s) to use.
+    :param zenoh_config: Zenoh JSON5 configuration file.
+    :param seed: seed of the layouts and the network (``None``: random).
+    :param out: run directory (default ``runs/imitation-<obstacles>obs-<timestamp>``).
+    :param verbose: 1 prints one line per round, 0 nothing.
+    :raises UsageError: invalid arguments, or an ``out`` that already holds a run.
+    """
+    if teacher_name not in TEACHERS:
+        raise UsageError(f"--teacher {teacher_name!r}: choose one of {', '.join(TEACHERS)}")
+    if not 0 <= noise <= 1:
+        raise UsageError(f"--noise {noise}: expected a probability in [0, 1]")
+    if steps < 1 or rounds < 1 or n_envs < 1 or epochs < 1 or batch_size < 1 or learning_rate <= 0:
+        raise UsageError("--steps, --rounds, --n-envs, --epochs, --batch-size and --lr must be positive")
+    if steps < rounds * n_envs:
+        raise UsageError(f"--steps {steps} is less than one step per environment and round ({rounds} x {n_envs})")
+    obstacles = list(obstacles) if isinstance(obstacles, (list, tuple)) else obstacles
+    env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation="egocentric")
+    hyperparams = resolve_hyperparams("maskable_ppo", config, overrides)
+    run_dir = Path(out) if out is not None else default_run_dir("imitation", obstacles)
+    if (run_dir / "settings.json").exists():
+        raise UsageError(f"--out {run_dir} already holds a run; choose another --out")
+    sim_ids = [sim_id] if isinstance(sim_id, str) else list(sim_id or [])
+    imitation = {"teacher": teacher_name, "steps": steps, "rounds": rounds, "epochs": epochs, "noise": noise,
+                 "batch_size": batch_size, "learning_rate": learning_rate}  # fmt: skip
+    settings: dict[str, Any] = {
+        "algo": "maskable_ppo",
+        "env": env_kwargs,
+        "hyperparams": hyperparams,
+        "seed": seed,
+        "total_steps": steps,
+        "save_every": None,
+        "protocol": PROTOCOL_VERSION,
+        "imitation": imitation,
+        "deterministic": True,  # covrl eval takes the most likely move: the teacher's, if learnt
+    }
+    if "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(1)  # as in covrl train: the simulator needs a core of its own
+    if seed is not None:
+        torch.manual_seed(seed)
+
+    with contextlib.ExitStack() as stack:
+        sims = open_simulators(connect, sim_ids, False, zenoh_config, n_envs, env_kwargs, 5.0, verbose)
+        stack.callback(sims.close)
+        env = sims.env
+        settings["n_envs"] = env.num_envs
+        settings["simulators"] = [client.hello.get("simulator", {}) for client in sims.clients]
+        model = algorithm_class("maskable_ppo")("MlpPolicy", env, seed=seed, device="cpu", verbose=0,
+                                                **model_kwargs(hyperparams))  # fmt: skip
+        teacher = RolloutTeacher(int(env_kwargs["width"]), int(env_kwargs["height"]), privileged=teacher_name == "privileged")
+        fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed)
+        rng = np.random.default_rng(seed)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
+
+        started, played, history = time.time(), 0, []
+        obs = env.reset()
+        per_round = [steps // rounds // env.num_envs + (1 if r < steps // env.num_envs % rounds else 0) for r in range(rounds)]
+        def save(name: str, path: Path | None = None) -> Path:
+            model.num_timesteps = played
+            settings["imitation"]["history"] = history
+            return save_checkpoint(model, path or run_dir / "checkpoints" / f"{name}.zip", settings)
+
+        for number, length in enumerate(per_round):
+            try:
+                student = None if number == 0 else fit.act
+                obs, stats = _play(env, obs, length, teacher, student, fit, rng, noise)
+                for _ in range(epochs):
+                    fit.epoch()
+            except (KeyboardInterrupt, ProtocolError) as exc:
+                if not history:
+                    raise
+                # The policy as fitted so far is kept; the states of the unfinished round are not.
+                saved = save(f"imitation_{played}_steps")
+                command = f"covrl train --resume {saved} --steps N"
+                lost = isinstance(exc, ProtocolError)
+                what = f"simulator lost ({exc})" if lost else "interrupted"
+                raise TrainingStopped(
+                    "lost" if lost else "interrupted",
+                    f"{what} in round {number + 1} of {rounds}; the policy as fitted so far is saved "
+                    f"to {saved}; evaluate it with covrl eval --model, or fine-tune it with: {command}",
+                    saved,
+                    command,
+                ) from None
+            played += length * env.num_envs
+            stats["states"] = float(len(fit))
+            history.append(stats)
+            if verbose:
+                who = "teacher" if number == 0 else "student"
+                print(f"round {number + 1}/{rounds}: {played} steps, {len(fit)} states; {who} agreed "
+                      f"{stats['agreement']:.3f} with the teacher, {stats['new_states']:.0f} new states, "
+                      f"success {stats['success']:.3f}, length {stats['length']:.1f}; "
+                      f"{time.time() - started:.0f} s", flush=True)  # fmt: skip
+        save(f"imitation_{played}_steps")
+        model_path = save("model", run_dir / "model.zip")
+    result = ImitationResult(run_dir, model_path, played, time.time() - started, history)
+    if verbose:
+        print(f"done: {played} steps in {result.wall_time:.1f} s\n  model: {model_path}\n"
+              f"  evaluate: covrl eval --model {model_path} --scenarios scenarios/obstacles10-500.jsonl\n"
+              f"  fine-tune with PPO: covrl train --resume {model_path} --steps N")  # fmt: skip
+    return result
+
+
+def _play(
+    env: Any,
+    obs: np.ndarray,
+    length: int,
+    teacher: RolloutTeacher,
+    student: Callable[[np.ndarray, np.ndarray], np.ndarray] | None,
+    fit: "_Fit",
+    rng: np.random.Generator,
+    noise: float,
+) -> tuple[np.ndarray, dict[str, float]]:
+    """Play ``length`` steps in every environment, label them, and add them to ``fit``.
+
+    Without a ``student`` the teacher plays, one of its best moves at random, and a random safe
+    move with probability ``noise``, so that the first round also shows states off its paths.
+    """
+    n = env.num_envs
+    agreed, successes, lengths = 0, [], []
+    trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    for _ in range(length):
+        masks = env.action_masks()
+        labels = teacher.best_moves(obs, env.scenarios)
+        if student is None:
+            choices = np.where((rng.random(n) < noise)[:, None], masks, labels)
+            actions = np.array([rng.choice(np.flatnonzero(row)) for row in choices])
+        else:
+            actions = student(obs, masks)
+        agreed += int(labels[np.arange(n), actions].sum())
+        next_obs, rewards, dones, infos = env.step(actions)
+        trace.append((obs, masks, labels, rewards.astype(np.float32), dones))
+        for info in (info for info, done in zip(infos, dones) if done):
+            successes.append(float(info.get("is_success", False)))
+            lengths.append(float(info["episode"]["l"]))
+        obs = next_obs
+    new = fit.add(trace)
+    stats = {
+        "agreement": agreed / (length * n),
+        "success": float(np.mean(successes)) if successes else float("nan"),
+        "length": float(np.mean(lengths)) if lengths else float("nan"),
+        "episodes": float(len(successes)),
+        "new_states": float(new),
+    }
+    return obs, stats
+
+
+class _Fit:
+    """The kept states and the supervised fit of a MaskablePPO policy's actor and critic."""
+
+    def __init__(self, policy: Any, learning_rate: float, batch_size: int, gamma: float, seed: int | None) -> None:
+        self.policy = policy
+        self.optimizer = torch.optim.Adam(policy.parameters(), lr=learning_rate)
+        self.batch_size = batch_size
+        self.gamma = gamma
+        self.rng = np.random.default_rng(seed)
+        self.obs: list[np.ndarray] = []  # uint8 0/1 planes
+        self.masks: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+        self.returns: list[np.ndarray] = []  # NaN: the episode did not end within the round
+        self._seen: set[bytes] = set()  # packed observations kept
+
+    def __len__(self) -> int:
+        return sum(len(block) for block in self.obs)
+
+    def add(self, trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> int:
+        """Keep a round's states not kept before, with the discounted return of each (of the episodes that ended).
+
+        A state the student loops through is played again and again; it is kept once (its
+        labels depend on the observation alone), so loops do not crowd out everything else.
+
+        :return: the number of new states.
+        """
+        obs, masks, labels, rewards, dones = (np.stack(column) for column in zip(*trace))  # (T, n, ...)
+        returns = np.full(rewards.shape, np.nan, dtype=np.float32)
+        running = np.full(rewards.shape[1], np.nan, dtype=np.float32)
+        for t in range(len(rewards) - 1, -1, -1):
+            running = np.where(dones[t], rewards[t], rewards[t] + self.gamma * running)
+            returns[t] = running
+        obs = obs.reshape(-1, obs.shape[-1]).astype(np.uint8)
+        keys = [row.tobytes() for row in np.packbits(obs, axis=1)]
+        new = [i for i, key in enumerate(keys) if key not in self._seen and not self._seen.add(key)]
+        self.obs.append(obs[new])
+        self.masks.append(masks.reshape(-1, masks.shape[-1])[new])
+        self.labels.append(labels.reshape(-1, labels.shape[-1])[new])
+        self.returns.append(returns.reshape(-1)[new])
+        return len(new)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, masks: np.ndarray) -> np.ndarray:
+        """The student's most likely allowed move in each observation."""
+        logits = self._logits(torch.as_tensor(obs, dtype=torch.float32))
+        logits = logits.masked_fill(~torch.as_tensor(masks, dtype=torch.bool), -torch.inf)
+        return logits.argmax(dim=1).numpy()
+
+    def epoch(self) -> None:
+        """One pass over every kept state, in random minibatches."""
+        obs, masks = np.concatenate(self.obs), np.concatenate(self.masks)
+        labels, returns = np.concatenate(self.labels), np.concatenate(self.returns)
+        order = self.rng.permutation(len(obs))
+        self.policy.set_training_mode(True)
+        for start in range(0, len(order), self.batch_size):
+            batch = order[start : start + self.batch_size]
+            x = torch.as_tensor(obs[batch], dtype=torch.float32)
+            allowed = torch.as_tensor(masks[batch], dtype=torch.bool)
+            best = torch.as_tensor(labels[batch], dtype=torch.bool) & allowed
+            log_probs = torch.log_softmax(self._logits(x).masked_fill(~allowed, -1e9), dim=1)
+            # -log P(one of the best moves): any of the teacher's tied moves is right.
+            actor_loss = -torch.logsumexp(log_probs.masked_fill(~best, -1e9), dim=1).mean()
+            target = torch.as_tensor(returns[batch])
+            ended = ~torch.isnan(target)
+            critic_loss = torch.tensor(0.0)
+            if ended.any():
+                values = self.policy.predict_values(x).squeeze(1)
+                critic_loss = torch.nn.functional.mse_loss(values[ended], target[ended])
+            # Actor and critic are separate networks, and Adam scales each parameter's step on its
+            # own, so the critic's larger loss does not drown the actor's (a shared gradient-norm
+            # clip would: it once held the actor to 66% agreement with the teacher).
+            self.optimizer.zero_grad()
+            (actor_loss + 0.5 * critic_loss).backward()
+            self.optimizer.step()
+        self.policy.set_training_mode(False)
+
+    def _logits(self, obs: torch.Tensor) -> torch.Tensor:
+        features = self.policy.extract_features(obs, self.policy.pi_features_extractor)
+        return self.policy.action_net(self.policy.mlp_extractor.forward_actor(features))
