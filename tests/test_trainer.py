@@ -227,6 +227,13 @@ def test_checkpoints_at_milestones_and_periodically():
     assert paper_milestones(5) == [10_000_000, 20_000_000, 40_000_000] and steps_label(40_000_000) == "40M"
 
 
+def test_a_milestone_and_a_periodic_checkpoint_on_the_same_step_are_saved_once():
+    saved = []
+    callback = CheckpointCallback(lambda name: saved.append(name) or name, [100_000], save_every=50_000)
+    _drive(callback, [0, 50_000, 100_000, 150_000])
+    assert saved == ["step_000050000", "milestone_100k", "step_000150000"]
+
+
 def test_resumed_training_does_not_repeat_milestones():
     saved = []
     callback = CheckpointCallback(lambda name: saved.append(name) or name, [100_000, 300_000], save_every=None)

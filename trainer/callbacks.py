@@ -40,7 +40,8 @@ class CheckpointCallback(BaseCallback):
     Save the model when training crosses a milestone and every ``save_every`` steps.
 
     Environment steps arrive ``n_envs`` at a time, so a checkpoint is taken at the first step
-    count at or past each milestone / multiple of ``save_every``.
+    count at or past each milestone / multiple of ``save_every``; when both fall on the same
+    step, only the milestone is written.
 
     :param save: ``save(name) -> Path`` saves the model under ``checkpoints/<name>.zip``.
     :param milestones: step counts saved as ``milestone_<label>``, e.g. ``milestone_100k``.
@@ -60,10 +61,12 @@ class CheckpointCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         now = self.num_timesteps
+        before = len(self.saved)
         for milestone in self.milestones:
             if self._last < milestone <= now:
                 self.saved.append(self.save(f"milestone_{steps_label(milestone)}"))
-        if self.save_every and now // self.save_every > self._last // self.save_every:
+        # A milestone saved at this very step already is the periodic checkpoint: not twice.
+        if self.save_every and now // self.save_every > self._last // self.save_every and len(self.saved) == before:
             self.saved.append(self.save(step_checkpoint_name(now)))
         self._last = now
         return True
