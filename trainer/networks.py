@@ -61,7 +61,10 @@ class FrontierDistance(BaseFeaturesExtractor):
                 torch.minimum(padded[:, :-2, 1:-1], padded[:, 2:, 1:-1]),
                 torch.minimum(padded[:, 1:-1, :-2], padded[:, 1:-1, 2:]),
             )
-            distance = torch.minimum(distance, step + 1).masked_fill(blocked, far)
+            relaxed = torch.minimum(distance, step + 1).masked_fill(blocked, far)
+            if torch.equal(relaxed, distance):  # every distance is final (the search has spread)
+                break
+            distance = relaxed
         distance = distance.clamp(max=far) / far
         return torch.cat([planes, distance[:, None], useful[:, None]], dim=1).flatten(1)
 
