@@ -1,8 +1,10 @@
-# Hyperparameters of the shipped imitation planner (models/README.md):
-#   covrl imitate --config configs/imitation.yaml ...   (the network, and the PPO phase below)
-#   covrl train --resume runs/NAME/model.zip --steps N  (MaskablePPO on the paper's reward)
-# The network is the beyond-paper one; the PPO phase starts from a policy that already plays
-# well, so it takes small steps: a lower learning rate, a tighter clip and little entropy bonus.
+# Network of the shipped imitation planner, models/imitation-planner.zip (models/README.md):
+#   covrl imitate --config configs/imitation.yaml ...    (DAgger on the rollout planner)
+# and the MaskablePPO phase that may follow it on the paper's reward:
+#   covrl train --resume runs/NAME/model.zip --steps N
+# That phase starts from a policy that already plays well, so it takes small steps: a lower
+# learning rate, a tighter clip and little entropy bonus. (Tried once for 600k steps, it did not
+# improve the policy: models/README.md.)
 n_steps: 256              # 16 envs x 256 = 4096 steps per rollout
 batch_size: 512
 n_epochs: 4
@@ -15,4 +17,5 @@ ent_coef: 0.001
 vf_coef: 0.5
 max_grad_norm: 0.5
 policy_kwargs:
-  net_arch: [256, 256]    # the egocentric window has 3 x 17 x 17 = 867 inputs
+  net_arch: [256, 256]
+  features_extractor_class: frontier_distance   # + the distance field to the frontier (trainer/networks.py)

@@ -145,22 +145,31 @@ class PolicyAgent(Agent):
         initial coverage rule are used.
     :param name: the row label.
     :param deterministic: take the most likely action instead of sampling.
+    :param seed: seed of torch's generator at the start of each session, so that sampled actions
+        repeat from run to run (``None``: not seeded).
     """
 
-    def __init__(self, model: Any, env_settings: dict[str, Any], name: str, deterministic: bool = False) -> None:
+    def __init__(
+        self, model: Any, env_settings: dict[str, Any], name: str, deterministic: bool = False, seed: int | None = 0
+    ) -> None:
         super().__init__(name)
         self.model = model
         self.observation = env_settings.get("observation", "paper")
         self.reward = env_settings.get("reward", "paper")
         self.initial_coverage = env_settings.get("initial_coverage", "start")
         self.deterministic = deterministic
+        self.seed = seed
         self._recurrent = "episode_start" in _parameters(model.predict)
         self._masked = "action_masks" in _parameters(model.predict)  # sb3-contrib's MaskablePPO
         self._state: Any = None
         self._starts = np.zeros(0, dtype=bool)
 
     def start(self, settings: dict[str, Any], num_envs: int) -> None:
-        """Reset the recurrent state (if the policy has one)."""
+        """Reset the recurrent state (if the policy has one) and seed the sampling."""
+        if self.seed is not None:
+            import torch
+
+            torch.manual_seed(self.seed)
         self._state = None
         self._starts = np.ones(num_envs, dtype=bool)
 

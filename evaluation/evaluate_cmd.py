@@ -49,15 +49,11 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file")
     parser.add_argument("--csv", metavar="OUT", help="write one CSV row per episode")
     parser.add_argument("--trajectories", metavar="OUT", help="write one JSON line per episode (positions and actions)")
-    choice = parser.add_mutually_exclusive_group()
-    choice.add_argument("--deterministic", action="store_true", default=None,
-                        help="policies take their most likely action (default: as the checkpoint says; sampling if it says nothing)")
-    choice.add_argument("--sample", dest="deterministic", action="store_false",
-                        help="policies sample their actions, whatever the checkpoint says")
+    parser.add_argument("--deterministic", action="store_true", help="policies take their most likely action instead of sampling")
     parser.add_argument("--num-envs", type=int, default=64, metavar="N", help="scenarios played at once (default %(default)s)")
     parser.add_argument("--max-steps", type=int, default=500, metavar="N", help="episode cap (default %(default)s, the paper's)")
     parser.add_argument("--initial-coverage", choices=("start", "window"), default="start", help="coverage at reset for built-in agents (default %(default)s, the paper's); policies use their training setting")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random agent (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random agent and of policies' sampled actions (default %(default)s)")
     parser.set_defaults(func=run_eval, agents=None)
     return parser
 
@@ -117,14 +113,16 @@ def _build_agent(kind: str, value: str, args: argparse.Namespace) -> Agent:
         agent = make_agent(value, seed=args.seed)
         agent.initial_coverage = args.initial_coverage
         return agent
-    return load_model_agent(value, deterministic=args.deterministic, name=value)
+    return load_model_agent(value, deterministic=args.deterministic, name=value, seed=args.seed)
 
 
-def load_model_agent(path: str | Path, deterministic: bool | None = None, name: str | None = None) -> PolicyAgent:
+def load_model_agent(
+    path: str | Path, deterministic: bool = False, name: str | None = None, seed: int | None = 0
+) -> PolicyAgent:
     """A trained policy from a ``covrl train`` checkpoint, with the environment settings it carries.
 
-    :param deterministic: take the most likely action (True) or sample (False); ``None``: what the
-        checkpoint's ``deterministic`` setting says (``covrl imitate`` sets it), else sample.
+    :param seed: seed of the sampled actions (see :class:`~evaluation.agents.PolicyAgent`).
+
     :raises ValueError: when there is no checkpoint at ``path``.
     """
     path = Path(path)
@@ -133,9 +131,7 @@ def load_model_agent(path: str | Path, deterministic: bool | None = None, name: 
     from trainer.checkpoints import load_policy
 
     model, settings = load_policy(path, device="cpu")
-    if deterministic is None:
-        deterministic = bool(settings.get("deterministic", False))
-    return PolicyAgent(model, settings.get("env", {}), name=name or str(path), deterministic=deterministic)
+    return PolicyAgent(model, settings.get("env", {}), name=name or str(path), deterministic=deterministic, seed=seed)
 
 
 def run_agents(

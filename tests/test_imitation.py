@@ -89,25 +89,32 @@ def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_tr
     assert "round 2/2: 6400 steps" in done.stdout
     settings = read_settings(run / "model.zip")
     assert settings["algo"] == "maskable_ppo" and settings["env"]["observation"] == "egocentric"
-    assert settings["deterministic"] is True and settings["num_timesteps"] == 6400
+    assert settings["num_timesteps"] == 6400
     first, second = settings["imitation"]["history"]
     assert first["agreement"] < 1.0  # the first round's random safe moves (noise 0.2) are not the teacher's
     assert first["success"] > 0.9  # the teacher covers its layouts
     # After one fit on 3200 labelled states the student already takes one of the teacher's best
     # moves far more often than a random safe move would (about 0.4 of the time).
     assert second["agreement"] > 0.55, second
-    # covrl eval takes the checkpoint as it is (most likely moves, as the checkpoint says).
+    # covrl eval takes the checkpoint with no other flag.
     scenarios = REPO_ROOT / "scenarios" / "obstacles5-100.jsonl"
     evaluated = covrl("eval", "--model", str(run / "model.zip"), "--scenarios", str(scenarios), "--num-envs", "100")
     assert evaluated.returncode == 0, evaluated.stderr
     row = next(line for line in evaluated.stdout.splitlines() if line.startswith(str(run)))
     assert int(row.split()[-1]) == 0  # no collisions: the mask
+    # covrl imitate --init goes on from it: the student plays every round, the steps add up.
+    more = covrl("imitate", "--init", str(run / "model.zip"), "--steps", "3200", "--rounds", "1", "--n-envs", "16",
+                 "--epochs", "1", "--seed", "1", "--out", str(tmp_path / "more"))  # fmt: skip
+    assert more.returncode == 0, more.stderr
+    assert "round 1/1: 9600 steps" in more.stdout and "student agreed" in more.stdout
+    continued = read_settings(tmp_path / "more" / "model.zip")
+    assert continued["imitation"]["before"] == settings["imitation"] and continued["num_timesteps"] == 9600
     # covrl train --resume continues it with MaskablePPO, and keeps how it was started.
     resumed = covrl("train", "--resume", str(run / "model.zip"), "--steps", str(6400 + 4096), "--n-envs", "16")
     assert resumed.returncode == 0, resumed.stderr
     model, after = load_policy(run / "model.zip")
     assert model.num_timesteps >= 6400 + 4096
-    assert after["imitation"] == settings["imitation"] and after["deterministic"] is True
+    assert after["imitation"] == settings["imitation"] and after["algo"] == "maskable_ppo"
 
 
 @pytest.mark.parametrize(
@@ -117,6 +124,9 @@ def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_tr
         (["--steps", "10", "--rounds", "2", "--n-envs", "8"], "less than one step per environment and round"),
         (["--obstacles", "5-2"], "expected a count K or a range LOW-HIGH"),
         (["--set", "no_such_key=1"], "no_such_key"),
+        (["--init", "models/paper-ppo-500k.zip"], "not a MaskablePPO policy on the egocentric observation"),
+        (["--init", "models/egocentric-maskable.zip", "--set", "ent_coef=0.1"], "cannot change the policy of --init"),
+        (["--init", "no/such.zip"], "no/such.zip is not a readable checkpoint zip"),
     ],
 )
 def test_covrl_imitate_refuses_bad_arguments_with_a_message_naming_them(tmp_path, args, message):

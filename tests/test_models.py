@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from conftest import REPO_ROOT
+from evaluation.agents import make_agent
 from evaluation.evaluate_cmd import load_model_agent
 from evaluation.runner import evaluate
 from sim_server.in_process import InProcessSession
@@ -27,3 +28,15 @@ def test_the_egocentric_planner_covers_open_and_obstacle_layouts_without_collisi
         episodes = evaluate(lambda s: InProcessSession(**s), agent, scenarios, num_envs=10).episodes
         assert not any(e.collided for e in episodes), name
         assert sum(e.success for e in episodes) >= 9, name  # RESULTS.md: 100% and 94% over the sets
+
+
+def test_the_imitation_planner_covers_ten_obstacle_layouts_about_as_fast_as_the_rollout_planner():
+    # RESULTS.md: 99.6% / 37.50 steps over all 500 layouts (sampling, seed 0); the planner 32.60.
+    scenarios = read_scenarios(REPO_ROOT / "scenarios" / "obstacles10-500.jsonl")[:64]
+    agent = load_model_agent(REPO_ROOT / "models" / "imitation-planner.zip", seed=0)
+    episodes = evaluate(lambda s: InProcessSession(**s), agent, scenarios, num_envs=64).episodes
+    assert not any(e.collided for e in episodes)
+    assert sum(e.success for e in episodes) >= 62
+    planner = evaluate(lambda s: InProcessSession(**s), make_agent("rollout"), scenarios, num_envs=64).episodes
+    mean = sum(e.steps for e in episodes) / len(episodes)
+    assert mean <= 1.5 * sum(e.steps for e in planner) / len(planner)

@@ -127,6 +127,11 @@ def _register_imitate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration to reach --connect")
     parser.add_argument("--seed", type=int, metavar="S", help="seed of the layouts and the network (default: random)")
     parser.add_argument("--out", metavar="DIR", help="run directory (default runs/imitation-<K>obs-<timestamp>)")
+    parser.add_argument("--sample", action="store_true",
+                        help="the policy plays moves drawn from it (as covrl eval does) instead of its most likely ones")
+    parser.add_argument("--init", metavar="CHECKPOINT",
+                        help="go on from an earlier covrl imitate checkpoint: its policy and hyperparameters, "
+                        "every round played by the policy")
     parser.set_defaults(func=imitate_main)  # fmt: skip
 
 
@@ -160,6 +165,8 @@ def imitate_main(args: argparse.Namespace) -> int:
             zenoh_config=args.zenoh_config,
             seed=args.seed,
             out=args.out,
+            init=args.init,
+            sample=args.sample,
         ),
     )
 

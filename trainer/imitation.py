@@ -10,14 +10,16 @@ it perfectly and the result stays map-less.
 
 DAgger (Ross et al., 2011), one round after another:
 
-1. play ``steps_per_round`` environment steps: the teacher's moves in the first round, the
-   student's own (most likely, masked) moves afterwards, so that later rounds visit the states
-   the student's own mistakes lead to;
+1. play ``steps / rounds`` environment steps: the teacher's moves in the first round (with
+   some random safe moves), the student's own (most likely, or sampled with ``sample``; always
+   masked) moves afterwards, so that later rounds visit the states its own mistakes lead to;
 2. label every visited state with *all* the moves the teacher rates best (the rollout's
-   shortest simulated coverage; there are often ties), and keep every round's states;
+   shortest simulated coverage; there are often ties), and keep every round's states, each
+   once, a state seen again (a loop) weighing more;
 3. fit the actor on all of them, maximising the probability the masked policy gives to the
    set of best moves, and the critic on the discounted returns of the episodes played.
 
+``init`` starts from an earlier run's policy instead, every round played by the student.
 The result is an ordinary covrl checkpoint: ``covrl eval --model`` evaluates it, and
 ``covrl train --resume`` continues it with MaskablePPO on the real reward (the hyperparameters
 stored in it are those of that PPO phase).
@@ -43,13 +45,15 @@ from evaluation.robot_map import RobotMap
 from protocol.errors import ProtocolError
 from protocol.version import PROTOCOL_VERSION
 from sim_server.observations import egocentric_memory
-from trainer.checkpoints import save_checkpoint
+from trainer.checkpoints import read_settings, save_checkpoint
 from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
 from trainer.remote_env import Obstacles, env_settings
 from trainer.train import TrainingStopped, UsageError, default_run_dir, open_simulators
 
 
 TEACHERS = ("rollout", "privileged")
+# A state seen again (the student looping through it) weighs up to this many times one seen once.
+REPEAT_WEIGHT = 4.0
 
 
 @dataclass
@@ -126,6 +130,8 @@ def run_imitation(
     zenoh_config: str | None = None,
     seed: int | None = None,
     out: str | Path | None = None,
+    init: str | Path | None = None,
+    sample: bool = False,
     verbose: int = 1,
 ) -> ImitationResult:
     """
@@ -148,6 +154,11 @@ def run_imitation(
     :param zenoh_config: Zenoh JSON5 configuration file.
     :param seed: seed of the layouts and the network (``None``: random).
     :param out: run directory (default ``runs/imitation-<obstacles>obs-<timestamp>``).
+    :param init: a checkpoint of an earlier ``covrl imitate`` run to go on from: its policy and
+        hyperparameters (``config`` and ``overrides`` must not be given), every round played by
+        the student, the step count continuing from the checkpoint's.
+    :param sample: the student plays moves drawn from its policy (as ``covrl eval`` does by
+        default) instead of its most likely ones.
     :param verbose: 1 prints one line per round, 0 nothing.
     :raises UsageError: invalid arguments, or an ``out`` that already holds a run.
     """
@@ -161,13 +172,28 @@ def run_imitation(
         raise UsageError(f"--steps {steps} is less than one step per environment and round ({rounds} x {n_envs})")
     obstacles = list(obstacles) if isinstance(obstacles, (list, tuple)) else obstacles
     env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation="egocentric")
-    hyperparams = resolve_hyperparams("maskable_ppo", config, overrides)
+    start_from: dict[str, Any] = {}
+    if init is not None:
+        if config is not None or overrides:
+            raise UsageError("--config/--set cannot change the policy of --init: its hyperparameters come from the checkpoint")
+        try:
+            start_from = read_settings(init)
+        except ValueError as exc:
+            raise UsageError(f"--init: {exc}") from None
+        if start_from.get("algo") != "maskable_ppo" or start_from["env"].get("observation") != "egocentric":
+            raise UsageError(f"--init {init}: not a MaskablePPO policy on the egocentric observation")
+        hyperparams = start_from["hyperparams"]
+    else:
+        hyperparams = resolve_hyperparams("maskable_ppo", config, overrides)
     run_dir = Path(out) if out is not None else default_run_dir("imitation", obstacles)
     if (run_dir / "settings.json").exists():
         raise UsageError(f"--out {run_dir} already holds a run; choose another --out")
     sim_ids = [sim_id] if isinstance(sim_id, str) else list(sim_id or [])
     imitation = {"teacher": teacher_name, "steps": steps, "rounds": rounds, "epochs": epochs, "noise": noise,
-                 "batch_size": batch_size, "learning_rate": learning_rate}  # fmt: skip
+                 "batch_size": batch_size, "learning_rate": learning_rate,
+                 "init": None if init is None else str(init), "sample": sample}  # fmt: skip
+    if start_from:
+        imitation["before"] = start_from.get("imitation")
     settings: dict[str, Any] = {
         "algo": "maskable_ppo",
         "env": env_kwargs,
@@ -177,7 +203,6 @@ def run_imitation(
         "save_every": None,
         "protocol": PROTOCOL_VERSION,
         "imitation": imitation,
-        "deterministic": True,  # covrl eval takes the most likely move: the teacher's, if learnt
     }
     if "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(1)  # as in covrl train: the simulator needs a core of its own
@@ -190,15 +215,18 @@ def run_imitation(
         env = sims.env
         settings["n_envs"] = env.num_envs
         settings["simulators"] = [client.hello.get("simulator", {}) for client in sims.clients]
-        model = algorithm_class("maskable_ppo")("MlpPolicy", env, seed=seed, device="cpu", verbose=0,
-                                                **model_kwargs(hyperparams))  # fmt: skip
+        cls = algorithm_class("maskable_ppo")
+        if init is not None:
+            model = cls.load(init, env=env, device="cpu")
+        else:
+            model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **model_kwargs(hyperparams))
         teacher = RolloutTeacher(int(env_kwargs["width"]), int(env_kwargs["height"]), privileged=teacher_name == "privileged")
         fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed)
         rng = np.random.default_rng(seed)
         run_dir.mkdir(parents=True, exist_ok=True)
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
 
-        started, played, history = time.time(), 0, []
+        started, played, history = time.time(), int(model.num_timesteps) if init is not None else 0, []
         obs = env.reset()
         per_round = [steps // rounds // env.num_envs + (1 if r < steps // env.num_envs % rounds else 0) for r in range(rounds)]
         def save(name: str, path: Path | None = None) -> Path:
@@ -208,7 +236,7 @@ def run_imitation(
 
         for number, length in enumerate(per_round):
             try:
-                student = None if number == 0 else fit.act
+                student = None if number == 0 and init is None else (fit.sample if sample else fit.act)
                 obs, stats = _play(env, obs, length, teacher, student, fit, rng, noise)
                 for _ in range(epochs):
                     fit.epoch()
@@ -231,7 +259,7 @@ def run_imitation(
             stats["states"] = float(len(fit))
             history.append(stats)
             if verbose:
-                who = "teacher" if number == 0 else "student"
+                who = "teacher" if student is None else "student"
                 print(f"round {number + 1}/{rounds}: {played} steps, {len(fit)} states; {who} agreed "
                       f"{stats['agreement']:.3f} with the teacher, {stats['new_states']:.0f} new states, "
                       f"success {stats['success']:.3f}, length {stats['length']:.1f}; "
@@ -303,7 +331,9 @@ class _Fit:
         self.masks: list[np.ndarray] = []
         self.labels: list[np.ndarray] = []
         self.returns: list[np.ndarray] = []  # NaN: the episode did not end within the round
-        self._seen: set[bytes] = set()  # packed observations kept
+        self._seen: dict[bytes, int] = {}  # packed observation -> index of the kept state
+        self._weights: list[float] = []  # per kept state: 1 + times seen again, at most REPEAT_WEIGHT
+        self._repeats: list[int] = []
 
     def __len__(self) -> int:
         return sum(len(block) for block in self.obs)
@@ -312,7 +342,8 @@ class _Fit:
         """Keep a round's states not kept before, with the discounted return of each (of the episodes that ended).
 
         A state the student loops through is played again and again; it is kept once (its
-        labels depend on the observation alone), so loops do not crowd out everything else.
+        labels depend on the observation alone), so loops do not crowd out everything else, but
+        it weighs up to ``REPEAT_WEIGHT`` times as much in the fit: it is where the student fails.
 
         :return: the number of new states.
         """
@@ -324,7 +355,18 @@ class _Fit:
             returns[t] = running
         obs = obs.reshape(-1, obs.shape[-1]).astype(np.uint8)
         keys = [row.tobytes() for row in np.packbits(obs, axis=1)]
-        new = [i for i, key in enumerate(keys) if key not in self._seen and not self._seen.add(key)]
+        new = []
+        for i, key in enumerate(keys):
+            kept = self._seen.get(key)
+            if kept is None:
+                self._seen[key] = len(self._weights) + len(new)
+                new.append(i)
+            else:
+                self._repeats.append(kept)
+        self._weights.extend([1.0] * len(new))
+        for kept in self._repeats:
+            self._weights[kept] = min(self._weights[kept] + 1.0, REPEAT_WEIGHT)
+        self._repeats.clear()
         self.obs.append(obs[new])
         self.masks.append(masks.reshape(-1, masks.shape[-1])[new])
         self.labels.append(labels.reshape(-1, labels.shape[-1])[new])
@@ -334,14 +376,22 @@ class _Fit:
     @torch.no_grad()
     def act(self, obs: np.ndarray, masks: np.ndarray) -> np.ndarray:
         """The student's most likely allowed move in each observation."""
+        return self._masked_logits(obs, masks).argmax(dim=1).numpy()
+
+    @torch.no_grad()
+    def sample(self, obs: np.ndarray, masks: np.ndarray) -> np.ndarray:
+        """An allowed move drawn from the student's policy in each observation."""
+        return torch.distributions.Categorical(logits=self._masked_logits(obs, masks)).sample().numpy()
+
+    def _masked_logits(self, obs: np.ndarray, masks: np.ndarray) -> torch.Tensor:
         logits = self._logits(torch.as_tensor(obs, dtype=torch.float32))
-        logits = logits.masked_fill(~torch.as_tensor(masks, dtype=torch.bool), -torch.inf)
-        return logits.argmax(dim=1).numpy()
+        return logits.masked_fill(~torch.as_tensor(masks, dtype=torch.bool), -torch.inf)
 
     def epoch(self) -> None:
         """One pass over every kept state, in random minibatches."""
         obs, masks = np.concatenate(self.obs), np.concatenate(self.masks)
         labels, returns = np.concatenate(self.labels), np.concatenate(self.returns)
+        weights = np.asarray(self._weights, dtype=np.float32)
         order = self.rng.permutation(len(obs))
         self.policy.set_training_mode(True)
         for start in range(0, len(order), self.batch_size):
@@ -351,7 +401,8 @@ class _Fit:
             best = torch.as_tensor(labels[batch], dtype=torch.bool) & allowed
             log_probs = torch.log_softmax(self._logits(x).masked_fill(~allowed, -1e9), dim=1)
             # -log P(one of the best moves): any of the teacher's tied moves is right.
-            actor_loss = -torch.logsumexp(log_probs.masked_fill(~best, -1e9), dim=1).mean()
+            weight = torch.as_tensor(weights[batch])
+            actor_loss = -(weight * torch.logsumexp(log_probs.masked_fill(~best, -1e9), dim=1)).sum() / weight.sum()
             target = torch.as_tensor(returns[batch])
             ended = ~torch.isnan(target)
             critic_loss = torch.tensor(0.0)

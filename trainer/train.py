@@ -86,8 +86,8 @@ class TrainResult:
     coverage_rate: float = float("nan")
 
 
-# Checkpoint settings a resumed run keeps: how the policy was started, how to evaluate it.
-_CARRIED_SETTINGS = ("imitation", "deterministic")
+# Checkpoint settings a resumed run keeps: how the policy was started (covrl imitate).
+_CARRIED_SETTINGS = ("imitation",)
 
 
 def default_steps(obstacles: int | list[int]) -> int:
