@@ -1,8 +1,10 @@
-"""Training curves of a run from its TensorBoard logs, drawn with matplotlib (Agg, no display).
+"""Training curves drawn with matplotlib (Agg, no display): of a run, from its TensorBoard logs,
+or of a ``covrl imitate`` checkpoint, from the per-round record it carries.
 
 Every directory under the run that holds ``events.out.tfevents.*`` files is read with
 TensorBoard's ``EventAccumulator``; each scalar tag gets one panel, each event directory one
-line (labelled by its path relative to the run).
+line (labelled by its path relative to the run). An imitation checkpoint gets one panel per
+round statistic, one line per ``covrl imitate`` run it went through (``--init`` chains them).
 """
 
 from __future__ import annotations
@@ -54,6 +56,35 @@ def load_scalars(run: str | Path, tags: tuple[str, ...] = DEFAULT_TAGS) -> dict[
     return series
 
 
+# Round statistics of covrl imitate (trainer.imitation), in panel order.
+IMITATION_TAGS = ("success", "length", "agreement")
+
+
+def imitation_series(settings: dict) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """The per-round statistics of a ``covrl imitate`` checkpoint's settings, as plot series.
+
+    :param settings: the checkpoint's settings (:func:`trainer.checkpoints.read_settings`).
+    :return: ``{statistic: {"run N": (steps, values)}}``, the first run first, each round at the
+        environment step count it ended on.
+    :raises ValueError: when the checkpoint was not trained by ``covrl imitate``.
+    """
+    phases, phase = [], settings.get("imitation")
+    if not phase:
+        raise ValueError("the checkpoint holds no imitation record (it was not trained by covrl imitate)")
+    while phase:
+        phases.insert(0, phase)
+        phase = phase.get("before")
+    series: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    done = 0
+    for number, phase in enumerate(phases, start=1):
+        history, per_round = phase["history"], phase["steps"] / phase["rounds"]
+        steps = np.array([entry.get("steps", done + per_round * (k + 1)) for k, entry in enumerate(history)])
+        for tag in IMITATION_TAGS:
+            series.setdefault(tag, {})[f"run {number}"] = (steps, np.array([entry[tag] for entry in history]))
+        done = steps[-1] if len(steps) else done
+    return series
+
+
 def plot_curves(run: str | Path, out: str | Path, tags: tuple[str, ...] = DEFAULT_TAGS) -> Path:
     """Draw one panel per tag found in the run's logs and save the figure (atomically).
 
@@ -63,25 +94,40 @@ def plot_curves(run: str | Path, out: str | Path, tags: tuple[str, ...] = DEFAUL
     :return: the path written.
     :raises ValueError: when none of ``tags`` is logged in the run.
     """
+    series = load_scalars(run, tags)
+    found = [tag for tag in tags if tag in series]
+    if not found:
+        raise ValueError(f"none of {', '.join(tags)} is logged under {run}; pick tags with --tag")
+    return _draw(series, found, Path(run).name, out)
+
+
+def plot_imitation(checkpoint: str | Path, out: str | Path) -> Path:
+    """Draw a ``covrl imitate`` checkpoint's round statistics (see :func:`imitation_series`).
+
+    :raises ValueError: when ``checkpoint`` is not a covrl checkpoint trained by ``covrl imitate``.
+    """
+    from trainer.checkpoints import read_settings
+
+    series = imitation_series(read_settings(checkpoint))
+    return _draw(series, list(IMITATION_TAGS), f"{Path(checkpoint).stem}: DAgger rounds (the policy's own episodes)", out)
+
+
+def _draw(series: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]], found: list[str], title: str, out: str | Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    series = load_scalars(run, tags)
-    found = [tag for tag in tags if tag in series]
-    if not found:
-        raise ValueError(f"none of {', '.join(tags)} is logged under {run}; pick tags with --tag")
     figure, axes = plt.subplots(1, len(found), figsize=(4.5 * len(found), 3.4), squeeze=False)
     for axis, tag in zip(axes[0], found):
         for label, (steps, values) in series[tag].items():
-            axis.plot(steps, values, label=label, linewidth=1.2)
+            axis.plot(steps, values, label=label, linewidth=1.2, marker="o" if len(steps) < 30 else None, markersize=3)
         axis.set_title(tag)
         axis.set_xlabel("steps")
         axis.grid(alpha=0.3)
         if len(series[tag]) > 1:
             axis.legend(fontsize=7)
-    figure.suptitle(Path(run).name)
+    figure.suptitle(title)
     figure.tight_layout()
     buffer = io.BytesIO()
     suffix = Path(out).suffix.lstrip(".").lower() or "png"
@@ -96,9 +142,12 @@ def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         "plot",
         help="draw a run's training curves from its TensorBoard logs",
         description="Plot scalar curves (default: mean episode reward, mean episode length, success rate) "
-        "over training steps from the TensorBoard event files under a run directory.",
+        "over training steps from the TensorBoard event files under a run directory, or a covrl imitate "
+        "checkpoint's DAgger rounds (success, episode length, agreement with the planner).",
     )
-    parser.add_argument("--run", required=True, metavar="DIR", help="run directory (covrl train --out DIR)")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--run", metavar="DIR", help="run directory (covrl train --out DIR)")
+    source.add_argument("--model", metavar="FILE", help="a covrl imitate checkpoint: its DAgger rounds' statistics")
     parser.add_argument("--out", required=True, metavar="FILE", help="image to write, e.g. curves.png")
     parser.add_argument("--tag", action="append", metavar="TAG", help=f"scalar tag to plot (repeatable; default {', '.join(DEFAULT_TAGS)})")
     parser.set_defaults(func=run_plot)
@@ -106,9 +155,12 @@ def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
 
 
 def run_plot(args: argparse.Namespace) -> int:
-    """``covrl plot``: 0 on success, 2 when the run has no such logs."""
+    """``covrl plot``: 0 on success, 2 when the run has no such logs (or the model no such record)."""
     try:
-        path = plot_curves(args.run, args.out, tuple(args.tag) if args.tag else DEFAULT_TAGS)
+        if args.model:
+            path = plot_imitation(args.model, args.out)
+        else:
+            path = plot_curves(args.run, args.out, tuple(args.tag) if args.tag else DEFAULT_TAGS)
     except (OSError, ValueError) as exc:
         print(f"covrl plot: {exc}", file=sys.stderr)
         return 2

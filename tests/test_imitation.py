@@ -103,12 +103,13 @@ def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_tr
     row = next(line for line in evaluated.stdout.splitlines() if line.startswith(str(run)))
     assert int(row.split()[-1]) == 0  # no collisions: the mask
     # covrl imitate --init goes on from it: the student plays every round, the steps add up.
-    more = covrl("imitate", "--init", str(run / "model.zip"), "--steps", "3200", "--rounds", "1", "--n-envs", "16",
-                 "--epochs", "1", "--seed", "1", "--out", str(tmp_path / "more"))  # fmt: skip
+    more = covrl("imitate", "--init", str(run / "model.zip"), "--sample", "--steps", "3200", "--rounds", "1",
+                 "--n-envs", "16", "--epochs", "1", "--seed", "1", "--out", str(tmp_path / "more"))  # fmt: skip
     assert more.returncode == 0, more.stderr
     assert "round 1/1: 9600 steps" in more.stdout and "student agreed" in more.stdout
     continued = read_settings(tmp_path / "more" / "model.zip")
     assert continued["imitation"]["before"] == settings["imitation"] and continued["num_timesteps"] == 9600
+    assert continued["imitation"]["sample"] is True and continued["imitation"]["init"] == str(run / "model.zip")
     # covrl train --resume continues it with MaskablePPO, and keeps how it was started.
     resumed = covrl("train", "--resume", str(run / "model.zip"), "--steps", str(6400 + 4096), "--n-envs", "16")
     assert resumed.returncode == 0, resumed.stderr
@@ -166,3 +167,18 @@ def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_
     assert len(saved) == 1
     model, settings = load_policy(saved[0])
     assert len(settings["imitation"]["history"]) >= 1 and model.num_timesteps >= 8000
+
+
+def test_the_shipped_imitation_planners_rounds_plot_as_one_line_per_run(tmp_path):
+    from evaluation.plot import imitation_series
+
+    series = imitation_series(read_settings(REPO_ROOT / "models" / "imitation-planner.zip"))
+    runs = series["success"]
+    assert list(runs) == ["run 1", "run 2", "run 3"]
+    assert [len(steps) for steps, _ in runs.values()] == [8, 6, 4]
+    assert runs["run 1"][0][0] == 100_000 and runs["run 3"][0][-1] == 1_800_000  # steps add up over the runs
+    assert all(0 <= value <= 1 for _, values in runs.values() for value in values)
+    done = covrl("plot", "--model", str(REPO_ROOT / "models" / "imitation-planner.zip"), "--out", str(tmp_path / "c.png"), timeout=60)
+    assert done.returncode == 0 and (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
+    refused = covrl("plot", "--model", str(REPO_ROOT / "models" / "paper-ppo-500k.zip"), "--out", str(tmp_path / "d.png"), timeout=60)
+    assert refused.returncode == 2 and "not trained by covrl imitate" in refused.stderr and not (tmp_path / "d.png").exists()

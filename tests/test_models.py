@@ -31,7 +31,7 @@ def test_the_egocentric_planner_covers_open_and_obstacle_layouts_without_collisi
 
 
 def test_the_imitation_planner_covers_ten_obstacle_layouts_about_as_fast_as_the_rollout_planner():
-    # RESULTS.md: 99.6% / 37.50 steps over all 500 layouts (sampling, seed 0); the planner 32.60.
+    # models/README.md: 99.8% / 35.38 steps over all 500 layouts (sampling, seed 0); the planner 32.60.
     scenarios = read_scenarios(REPO_ROOT / "scenarios" / "obstacles10-500.jsonl")[:64]
     agent = load_model_agent(REPO_ROOT / "models" / "imitation-planner.zip", seed=0)
     episodes = evaluate(lambda s: InProcessSession(**s), agent, scenarios, num_envs=64).episodes

@@ -257,6 +257,7 @@ def run_imitation(
                 ) from None
             played += length * env.num_envs
             stats["states"] = float(len(fit))
+            stats["steps"] = float(played)
             history.append(stats)
             if verbose:
                 who = "teacher" if student is None else "student"
