@@ -65,8 +65,9 @@ class ImitationResult:
     :param num_timesteps: environment steps played in all rounds.
     :param wall_time: seconds from the first step to the last save.
     :param rounds: per round: states kept so far, the student's agreement with the teacher
-        (on the round's own states, before fitting them), and its episodes' success rate and
-        mean length (the first round: the teacher's).
+        (on the round's own states, before fitting them, loops counted at every pass), and the
+        success rate and mean length of the episodes that ended in the round (the first round:
+        the teacher's).
     """
 
     run_dir: Path
