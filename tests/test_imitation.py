@@ -169,10 +169,11 @@ def test_covrl_imitate_will_not_overwrite_a_run(tmp_path):
 
 
 def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_path):
+    # With the privileged teacher, which also runs that path end to end through a simulator.
     run = tmp_path / "run"
     process = subprocess.Popen(
         [sys.executable, "-m", "covrl", "imitate", "--steps", "400000", "--rounds", "50", "--n-envs", "8",
-         "--epochs", "1", "--seed", "0", "--out", str(run)],
+         "--epochs", "1", "--seed", "0", "--teacher", "privileged", "--out", str(run)],
         cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as from a terminal
     )  # fmt: skip
@@ -190,6 +191,8 @@ def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_
     assert len(saved) == 1
     model, settings = load_policy(saved[0])
     assert len(settings["imitation"]["history"]) >= 1 and model.num_timesteps >= 8000
+    # The privileged teacher read each episode's layout from the simulator's reset blocks.
+    assert settings["imitation"]["teacher"] == "privileged" and settings["imitation"]["history"][0]["success"] > 0.9
 
 
 def test_the_shipped_imitation_planners_rounds_plot_as_one_line_per_run(tmp_path):
@@ -205,3 +208,24 @@ def test_the_shipped_imitation_planners_rounds_plot_as_one_line_per_run(tmp_path
     assert done.returncode == 0 and (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
     refused = covrl("plot", "--model", str(REPO_ROOT / "models" / "paper-ppo-500k.zip"), "--out", str(tmp_path / "d.png"), timeout=60)
     assert refused.returncode == 2 and "not trained by covrl imitate" in refused.stderr and not (tmp_path / "d.png").exists()
+
+
+def test_the_privileged_teacher_plans_on_the_true_layout_and_needs_it():
+    session = InProcessSession(num_envs=16, obstacles=10, observation="egocentric", seed=5, autoreset=True)
+    world, grid = session.world, bit_grid(9, 9)
+    planner = RolloutPlanner(grid)
+    own, privileged = RolloutTeacher(9, 9), RolloutTeacher(9, 9, privileged=True)
+    obs = session.reset(seed=5)["obs"]
+    differ = 0
+    for _ in range(30):
+        layouts = [{"obstacles": [[int(x), int(y)] for y, x in zip(*np.nonzero(world.obstacles[i]))]} for i in range(16)]
+        labels, mine = privileged.best_moves(obs, layouts), own.best_moves(obs)
+        position, covered, _ = egocentric_memory(obs, 9, 9)
+        for i in range(16):
+            truth = RobotMap.from_memory(grid, position[i], covered[i], world.obstacles[i])
+            assert list(np.flatnonzero(labels[i])) == planner.best_moves(truth)
+        differ += int((labels != mine).any(axis=1).sum())
+        obs = session.step(np.array([np.flatnonzero(row)[0] for row in mine]))["obs"]
+    assert differ > 0  # obstacles the robot has not seen yet change the best moves
+    with pytest.raises(ValueError, match="needs the layout of every episode"):
+        privileged.best_moves(obs)
