@@ -132,6 +132,7 @@ def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_tr
     assert "round 1/1: 9600 steps" in more.stdout and "student agreed" in more.stdout
     continued = read_settings(tmp_path / "more" / "model.zip")
     assert continued["imitation"]["before"] == settings["imitation"] and continued["num_timesteps"] == 9600
+    assert continued["total_steps"] == 9600  # a plain covrl train --resume would not stop at once
     assert continued["imitation"]["sample"] is True and continued["imitation"]["init"] == str(run / "model.zip")
     # covrl train --resume continues it with MaskablePPO, and keeps how it was started.
     resumed = covrl("train", "--resume", str(run / "model.zip"), "--steps", str(6400 + 4096), "--n-envs", "16")
@@ -186,7 +187,7 @@ def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_
     finally:
         process.kill()
     assert process.returncode == 130, err
-    assert "interrupted in round" in err and "covrl train --resume" in err
+    assert "interrupted after round" in err and "covrl train --resume" in err
     saved = sorted((run / "checkpoints").glob("imitation_*_steps.zip"))
     assert len(saved) == 1
     model, settings = load_policy(saved[0])

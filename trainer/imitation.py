@@ -221,15 +221,19 @@ def run_imitation(
             model = cls.load(init, env=env, device="cpu")
         else:
             model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **model_kwargs(hyperparams))
+        # Step counts go on from the checkpoint's: covrl train --resume continues from here.
+        started_at = int(model.num_timesteps) if init is not None else 0
+        settings["total_steps"] = started_at + steps
         teacher = RolloutTeacher(int(env_kwargs["width"]), int(env_kwargs["height"]), privileged=teacher_name == "privileged")
         fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed)
         rng = np.random.default_rng(seed)
         run_dir.mkdir(parents=True, exist_ok=True)
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
 
-        started, played, history = time.time(), int(model.num_timesteps) if init is not None else 0, []
+        started, played, history = time.time(), started_at, []
         obs = env.reset()
         per_round = [steps // rounds // env.num_envs + (1 if r < steps // env.num_envs % rounds else 0) for r in range(rounds)]
+
         def save(name: str, path: Path | None = None) -> Path:
             model.num_timesteps = played
             settings["imitation"]["history"] = history
@@ -241,31 +245,31 @@ def run_imitation(
                 obs, stats = _play(env, obs, length, teacher, student, fit, rng, noise)
                 for _ in range(epochs):
                     fit.epoch()
+                played += length * env.num_envs
+                stats["states"] = float(len(fit))
+                stats["steps"] = float(played)
+                history.append(stats)
+                if verbose:
+                    who = "teacher" if student is None else "student"
+                    print(f"round {number + 1}/{rounds}: {played} steps, {len(fit)} states; {who} agreed "
+                          f"{stats['agreement']:.3f} with the teacher, {stats['new_states']:.0f} new states, "
+                          f"success {stats['success']:.3f}, length {stats['length']:.1f}; "
+                          f"{time.time() - started:.0f} s", flush=True)  # fmt: skip
             except (KeyboardInterrupt, ProtocolError) as exc:
                 if not history:
                     raise
-                # The policy as fitted so far is kept; the states of the unfinished round are not.
+                # The policy as fitted so far is kept; the states of an unfinished round are not.
                 saved = save(f"imitation_{played}_steps")
                 command = f"covrl train --resume {saved} --steps N"
                 lost = isinstance(exc, ProtocolError)
                 what = f"simulator lost ({exc})" if lost else "interrupted"
                 raise TrainingStopped(
                     "lost" if lost else "interrupted",
-                    f"{what} in round {number + 1} of {rounds}; the policy as fitted so far is saved "
+                    f"{what} after round {len(history)} of {rounds}; the policy as fitted so far is saved "
                     f"to {saved}; evaluate it with covrl eval --model, or fine-tune it with: {command}",
                     saved,
                     command,
                 ) from None
-            played += length * env.num_envs
-            stats["states"] = float(len(fit))
-            stats["steps"] = float(played)
-            history.append(stats)
-            if verbose:
-                who = "teacher" if student is None else "student"
-                print(f"round {number + 1}/{rounds}: {played} steps, {len(fit)} states; {who} agreed "
-                      f"{stats['agreement']:.3f} with the teacher, {stats['new_states']:.0f} new states, "
-                      f"success {stats['success']:.3f}, length {stats['length']:.1f}; "
-                      f"{time.time() - started:.0f} s", flush=True)  # fmt: skip
         save(f"imitation_{played}_steps")
         model_path = save("model", run_dir / "model.zip")
     result = ImitationResult(run_dir, model_path, played, time.time() - started, history)
