@@ -36,25 +36,32 @@ def test_format_frame_draws_north_up_with_the_robot_and_counts():
     assert pick_row(frame, 5) is None
 
 
-def test_watch_draws_frames_of_a_stepping_session_and_exits_after_n(sim_server):
-    endpoint, sim_id = sim_server
-    command = [sys.executable, "-m", "covrl", "watch", "--connect", endpoint, "--frames", "3", "--timeout", "60", "--plain"]
+def _watch_while_stepping(command: list[str], step) -> subprocess.CompletedProcess:
+    """Run ``covrl watch`` (``command``) and call ``step()`` until it exits; its finished process."""
     watcher = subprocess.Popen(command, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        with SimClient(endpoint, sim_id=sim_id) as client:
-            session = client.create(num_envs=2, obstacles=3, seed=4)
-            session.reset()
-            deadline = time.monotonic() + 60
-            # Frames are published only once the watcher's subscription has reached the simulator.
-            while watcher.poll() is None and time.monotonic() < deadline:
-                session.step(np.array([0, 2]))
-                time.sleep(0.02)
+        deadline = time.monotonic() + 60
+        # Frames are published only once the watcher's subscription has reached the simulator.
+        while watcher.poll() is None and time.monotonic() < deadline:
+            step()
+            time.sleep(0.02)
         out, err = watcher.communicate(timeout=30)
     finally:
         if watcher.poll() is None:
             watcher.kill()
             watcher.wait()
-    assert watcher.returncode == 0, err
+    return subprocess.CompletedProcess(command, watcher.returncode, out, err)
+
+
+def test_watch_draws_frames_of_a_stepping_session_and_exits_after_n(sim_server):
+    endpoint, sim_id = sim_server
+    command = [sys.executable, "-m", "covrl", "watch", "--connect", endpoint, "--frames", "3", "--timeout", "60", "--plain"]
+    with SimClient(endpoint, sim_id=sim_id) as client:
+        session = client.create(num_envs=2, obstacles=3, seed=4)
+        session.reset()
+        done = _watch_while_stepping(command, lambda: session.step(np.array([0, 2])))
+    out, err = done.stdout, done.stderr
+    assert done.returncode == 0, err
     assert f"covrl/sim/{sim_id}/stream/*" in err
     headers = [line for line in out.splitlines() if line.startswith("stream ")]
     assert len(headers) == 3
@@ -72,23 +79,17 @@ def test_watch_one_stream_by_its_id(sim_server):
         assert watched.stream and watched.stream != other.stream
         command = [sys.executable, "-m", "covrl", "watch", "--connect", endpoint, "--sim", sim_id,
                    "--stream", watched.stream, "--frames", "2", "--timeout", "60", "--plain"]  # fmt: skip
-        watcher = subprocess.Popen(command, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
-            other.reset()
-            watched.reset()
-            deadline = time.monotonic() + 60
-            while watcher.poll() is None and time.monotonic() < deadline:
-                other.step(np.array([0]))
-                watched.step(np.array([2]))
-                time.sleep(0.02)
-            out, err = watcher.communicate(timeout=30)
-        finally:
-            if watcher.poll() is None:
-                watcher.kill()
-                watcher.wait()
-    assert watcher.returncode == 0, err
-    assert f"covrl/sim/{sim_id}/stream/{watched.stream}" in err
-    headers = [line for line in out.splitlines() if line.startswith("stream ")]
+        other.reset()
+        watched.reset()
+
+        def step_both() -> None:
+            other.step(np.array([0]))
+            watched.step(np.array([2]))
+
+        done = _watch_while_stepping(command, step_both)
+    assert done.returncode == 0, done.stderr
+    assert f"covrl/sim/{sim_id}/stream/{watched.stream}" in done.stderr
+    headers = [line for line in done.stdout.splitlines() if line.startswith("stream ")]
     assert len(headers) == 2 and all(line.startswith(f"stream {watched.stream}  ") for line in headers)
 
 

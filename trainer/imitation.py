@@ -308,7 +308,7 @@ def _play(
             actions = student(obs, masks)
         agreed += int(labels[np.arange(n), actions].sum())
         next_obs, rewards, dones, infos = env.step(actions)
-        trace.append((obs, masks, labels, rewards.astype(np.float32), dones))
+        trace.append((obs.astype(np.uint8), masks, labels, rewards.astype(np.float32), dones))  # 0/1 planes
         for info in (info for info, done in zip(infos, dones) if done):
             successes.append(float(info.get("is_success", False)))
             lengths.append(float(info["episode"]["l"]))
@@ -333,16 +333,15 @@ class _Fit:
         self.batch_size = batch_size
         self.gamma = gamma
         self.rng = np.random.default_rng(seed)
-        self.obs: list[np.ndarray] = []  # uint8 0/1 planes
-        self.masks: list[np.ndarray] = []
-        self.labels: list[np.ndarray] = []
-        self.returns: list[np.ndarray] = []  # NaN: the episode did not end within the round
+        self.obs = np.zeros((0, *policy.observation_space.shape), dtype=np.uint8)  # 0/1 planes
+        self.masks = np.zeros((0, policy.action_space.n), dtype=bool)
+        self.labels = np.zeros((0, policy.action_space.n), dtype=bool)
+        self.returns = np.zeros(0, dtype=np.float32)  # NaN: the episode did not end within the round
+        self.weights = np.zeros(0, dtype=np.float32)  # 1 + times seen again, at most REPEAT_WEIGHT
         self._seen: dict[bytes, int] = {}  # packed observation -> index of the kept state
-        self._weights: list[float] = []  # per kept state: 1 + times seen again, at most REPEAT_WEIGHT
-        self._repeats: list[int] = []
 
     def __len__(self) -> int:
-        return sum(len(block) for block in self.obs)
+        return len(self.obs)
 
     def add(self, trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> int:
         """Keep a round's states not kept before, with the discounted return of each (of the episodes that ended).
@@ -359,24 +358,23 @@ class _Fit:
         for t in range(len(rewards) - 1, -1, -1):
             running = np.where(dones[t], rewards[t], rewards[t] + self.gamma * running)
             returns[t] = running
-        obs = obs.reshape(-1, obs.shape[-1]).astype(np.uint8)
-        keys = [row.tobytes() for row in np.packbits(obs, axis=1)]
-        new = []
-        for i, key in enumerate(keys):
+        obs = obs.reshape(-1, obs.shape[-1])
+        new, repeats = [], []
+        for i, key in enumerate(row.tobytes() for row in np.packbits(obs, axis=1)):
             kept = self._seen.get(key)
             if kept is None:
-                self._seen[key] = len(self._weights) + len(new)
+                self._seen[key] = len(self) + len(new)
                 new.append(i)
             else:
-                self._repeats.append(kept)
-        self._weights.extend([1.0] * len(new))
-        for kept in self._repeats:
-            self._weights[kept] = min(self._weights[kept] + 1.0, REPEAT_WEIGHT)
-        self._repeats.clear()
-        self.obs.append(obs[new])
-        self.masks.append(masks.reshape(-1, masks.shape[-1])[new])
-        self.labels.append(labels.reshape(-1, labels.shape[-1])[new])
-        self.returns.append(returns.reshape(-1)[new])
+                repeats.append(kept)
+        # Concatenated once here, not at every epoch.
+        self.obs = np.concatenate([self.obs, obs[new]])
+        self.masks = np.concatenate([self.masks, masks.reshape(-1, masks.shape[-1])[new]])
+        self.labels = np.concatenate([self.labels, labels.reshape(-1, labels.shape[-1])[new]])
+        self.returns = np.concatenate([self.returns, returns.reshape(-1)[new]])
+        self.weights = np.concatenate([self.weights, np.ones(len(new), dtype=np.float32)])
+        np.add.at(self.weights, np.asarray(repeats, dtype=np.int64), 1.0)
+        np.minimum(self.weights, REPEAT_WEIGHT, out=self.weights)
         return len(new)
 
     @torch.no_grad()
@@ -395,9 +393,7 @@ class _Fit:
 
     def epoch(self) -> None:
         """One pass over every kept state, in random minibatches."""
-        obs, masks = np.concatenate(self.obs), np.concatenate(self.masks)
-        labels, returns = np.concatenate(self.labels), np.concatenate(self.returns)
-        weights = np.asarray(self._weights, dtype=np.float32)
+        obs, masks, labels, returns, weights = self.obs, self.masks, self.labels, self.returns, self.weights
         order = self.rng.permutation(len(obs))
         self.policy.set_training_mode(True)
         for start in range(0, len(order), self.batch_size):
