@@ -195,14 +195,22 @@ def model_kwargs(hyperparams: dict[str, Any]) -> dict[str, Any]:
     """
     The SB3 constructor's keyword arguments for ``hyperparams``: a copy, with a feature
     extractor given by name (``policy_kwargs: {features_extractor_class: frontier_distance}``,
-    see :data:`trainer.networks.FEATURES_EXTRACTORS`) replaced by its class.
+    see :data:`trainer.networks.FEATURES_EXTRACTORS`) replaced by its class, and SB3's default
+    Adam optimizer asked for its fused kernel (``optimizer_kwargs: {fused: false}`` turns it off;
+    the updates are the same within float rounding).
 
     :raises HyperparamError: for a name that is not one of them.
     """
     from trainer.networks import FEATURES_EXTRACTORS
 
     kwargs = copy.deepcopy(hyperparams)  # SB3 writes into policy_kwargs; the settings stay JSON
-    policy_kwargs = kwargs.get("policy_kwargs") or {}
+    policy_kwargs = kwargs.setdefault("policy_kwargs", {}) or {}
+    if "optimizer_class" not in policy_kwargs:
+        # SB3's default optimizer is Adam (A2C replaces it by RMSprop with kwargs of its own):
+        # the fused kernel does the same update in one pass instead of ~10 small ops per tensor,
+        # 1.7x faster PPO training with the paper's tiny networks (tests/test_fused_adam.py).
+        policy_kwargs["optimizer_kwargs"] = {"fused": True, **(policy_kwargs.get("optimizer_kwargs") or {})}
+    kwargs["policy_kwargs"] = policy_kwargs
     name = policy_kwargs.get("features_extractor_class")
     if isinstance(name, str):
         if name not in FEATURES_EXTRACTORS:
