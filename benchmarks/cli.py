@@ -1,4 +1,4 @@
-"""``covrl bench [sim|channel|train|all] [--json] [--out FILE] [--quick]``.
+"""``covrl bench [sim|channel|train|gym|all] [--json] [--out FILE] [--quick]``.
 
 Runs the suites in one process (starting the simulator and echo processes it needs), then
 prints the Markdown report (or, with ``--json``, the raw results) and, with ``--out``, writes
@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-SUITES = ("sim", "channel", "train")
+SUITES = ("sim", "channel", "train", "gym")
 
 
 def _suite_runner(name: str) -> Callable[[bool], list[dict[str, Any]]]:
@@ -24,6 +24,8 @@ def _suite_runner(name: str) -> Callable[[bool], list[dict[str, Any]]]:
         from benchmarks.core import run
     elif name == "channel":
         from benchmarks.channel import run
+    elif name == "gym":
+        from benchmarks.gym_api import run
     else:
         from benchmarks.training import run
     return run
@@ -36,9 +38,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """
     parser = subparsers.add_parser(
         "bench",
-        help="benchmark the simulator, the Zenoh channel and PPO training",
+        help="benchmark the simulator, the Zenoh channel, PPO training and the gymnasium vector env",
         description="Measure simulator steps/s, Zenoh step latency against a raw echo, and SB3 PPO "
-        "frames per second remote versus in-process; print a Markdown report or JSON.",
+        "frames per second remote versus in-process, and env-steps/s of gymnasium.make_vec against SB3's "
+        "RemoteVecEnv; print a Markdown report or JSON.",
     )
     parser.add_argument("suite", nargs="?", choices=(*SUITES, "all"), default="all", help="what to measure (default: all)")
     parser.add_argument("--json", action="store_true", help="print the results as JSON instead of Markdown")

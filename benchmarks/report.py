@@ -129,6 +129,22 @@ def _train(rows: list[dict[str, Any]]) -> list[str]:
     ]
 
 
+def _gym(rows: list[dict[str, Any]]) -> list[str]:
+    body = [[r["kind"], str(r["num_envs"]), _int(r["steps_per_s"]), _ratio(r["over_remote_vec_env"])] for r in rows]
+    return [
+        "## Gymnasium vector environments",
+        "",
+        "16 environments, 5 obstacles, random actions, one local simulator process. *RemoteVecEnv*: "
+        "SB3's batched VecEnv; *make_vec*: `gymnasium.make_vec(\"covrl/Coverage-v0\", num_envs=16)` "
+        "(`CoverageVectorEnv`, one batched request per step); *SyncVectorEnv*: gymnasium's "
+        "`SyncVectorEnv` over 16 `RemoteCoverageEnv` (one request per environment). "
+        f"Medians over {rows[0]['repeats']} loops.",
+        "",
+        *_table(["vector env", "envs", "env-steps/s", "over RemoteVecEnv"], body),
+        "",
+    ]
+
+
 def render(results: dict[str, Any]) -> str:
     """The Markdown report of ``results`` (as built by :func:`benchmarks.cli.run_bench`).
 
@@ -145,7 +161,7 @@ def render(results: dict[str, Any]) -> str:
         lines += ["**Quick run**: short loops, smoke-test numbers only.", ""]
     lines += _machine(results) + _targets(results)
     suites = results["suites"]
-    for name, section in (("sim", _sim), ("channel", _channel), ("train", _train)):
+    for name, section in (("sim", _sim), ("channel", _channel), ("train", _train), ("gym", _gym)):
         if suites.get(name):
             lines += section(suites[name])
     if PROFILE_NOTES.exists():

@@ -40,7 +40,7 @@ def _check(name: str, goal: str, value: float | None, at_most: float | None = No
 def evaluate(suites: dict[str, Any]) -> list[dict[str, Any]]:
     """Check the targets on the results of the suites that ran.
 
-    :param suites: ``{"sim": [...], "channel": [...], "train": [...]}`` (any subset)
+    :param suites: ``{"sim": [...], "channel": [...], "train": [...], "gym": [...]}`` (any subset)
     :return: one :class:`Target` (as a dict) per target
     """
     one = _channel_row(suites, 1)
@@ -57,4 +57,9 @@ def evaluate(suites: dict[str, Any]) -> list[dict[str, Any]]:
             _check(f"PPO fps ({setting} setting): remote / in-process", ">= 0.9x",
                    row and row["ratios"]["fps"], at_least=0.9)  # fmt: skip
         )
+    make_vec = next((r for r in suites.get("gym", []) if r["kind"] == "make_vec"), None)
+    targets.append(
+        _check("16 envs: gymnasium.make_vec / RemoteVecEnv env-steps/s", ">= 0.9x",
+               make_vec and make_vec["over_remote_vec_env"], at_least=0.9)  # fmt: skip
+    )
     return [asdict(target) for target in targets]

@@ -54,7 +54,7 @@ def test_remote_env_reset_seed_reproduces_the_layout_and_info(sim_server):
         assert info_a["scenario"] == info_b["scenario"]
         assert info_a["scenario"] != info_c["scenario"]
         assert len(info_a["scenario"]["obstacles"]) == 5
-        assert info_a["covered"] >= 1 and info_a["collided"] is False
+        assert info_a["covered"] >= 1 and info_a["collided"] == np.False_  # NumPy info values
         assert tuple(info_a["position"]) == tuple(info_a["scenario"]["start"])
         _, _, _, _, step_info = env.step(0)
         assert {"position", "covered", "collided", "coverable", "scenario"} <= set(step_info)

@@ -1,0 +1,73 @@
+"""What a gymnasium environment holds on a simulator, freed on ``close()`` or when it is collected.
+
+An environment may start a local simulator process (no endpoint given, as ``covrl train``
+does), open a :class:`~protocol.client.SimClient` and open sessions on it. They are kept in an
+:class:`EnvResources` that is released once: by ``close()``, or by a ``weakref.finalize``
+when the environment is garbage-collected without ``close()`` (a notebook that rebinds ``env``
+sixty-five times would otherwise fill the simulator's session table).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import weakref
+from typing import Any, Callable
+
+from protocol.client import SimClient
+from protocol.errors import ProtocolError
+from trainer.local_sim import LocalSimulator
+
+
+class EnvResources:
+    """
+    The client (and local simulator) an environment uses, and what to free, in reverse order.
+
+    :param connect: Zenoh endpoint(s) of the simulator; ``None`` (with no ``client``) starts a
+        local simulator process on a free loopback port, stopped on release.
+    :param sim_id: the simulator to use (default: the first one found, or a fresh local id).
+    :param client: an open client to use instead; it is left open on release.
+    """
+
+    def __init__(self, connect: str | list[str] | None, sim_id: str | None, client: SimClient | None) -> None:
+        self._stack = contextlib.ExitStack()
+        self.local: LocalSimulator | None = None
+        try:
+            if client is None:
+                if connect is None:
+                    self.local = LocalSimulator(sim_id=sim_id).start()
+                    self._stack.callback(self.local.stop)
+                    connect, sim_id = self.local.endpoint, self.local.sim_id
+                client = SimClient(connect, sim_id=sim_id)
+                self._stack.callback(client.close)
+        except BaseException:
+            self._stack.close()
+            raise
+        self.client = client
+
+    def on_release(self, release: Callable[[], Any]) -> None:
+        """Run ``release()`` first when the resources are freed (e.g. a session's ``close``); protocol errors are ignored."""
+
+        def quietly() -> None:
+            try:
+                release()
+            except ProtocolError:
+                pass  # the simulator is gone or already forgot the session: nothing left to free
+
+        self._stack.callback(quietly)
+
+    def release(self) -> None:
+        """Close the sessions, the client opened here, then stop the local simulator. Safe to call twice."""
+        self._stack.close()
+
+    def bind(self, owner: object) -> weakref.finalize:
+        """
+        Release these resources when ``owner`` is garbage-collected.
+
+        :return: the finaliser; calling it releases at once (and only once): ``owner.close()``
+            should call it.
+        """
+        finaliser = weakref.finalize(owner, self.release)
+        # At interpreter exit the client's token disappears with the process and the simulator
+        # frees its sessions itself (PROTOCOL.md 8); a local simulator ends with its parent.
+        finaliser.atexit = False
+        return finaliser

@@ -1,0 +1,26 @@
+"""The Gymnasium ids of covrl's environment, registered when the ``trainer`` package is imported.
+
+``gymnasium.make(ENV_ID)`` gives a :class:`trainer.remote_env.RemoteCoverageEnv` and
+``gymnasium.make_vec(ENV_ID, num_envs=N)`` a :class:`trainer.gym_vector.CoverageVectorEnv`
+(one batched session per simulator, not N single environments). Without ``connect`` either
+one starts a local simulator process and stops it on ``close()``.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+ENV_ID = "covrl/Coverage-v0"
+
+
+def register_envs() -> None:
+    """Register :data:`ENV_ID` with Gymnasium (a second call changes nothing)."""
+    if ENV_ID in gym.registry:
+        return
+    gym.register(
+        id=ENV_ID,
+        entry_point="trainer.remote_env:RemoteCoverageEnv",
+        vector_entry_point="trainer.gym_vector:CoverageVectorEnv",
+        # The simulator truncates episodes itself (max_steps, 500 by default): no TimeLimit wrapper.
+        max_episode_steps=None,
+    )
