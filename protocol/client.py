@@ -30,7 +30,7 @@ from protocol import keys
 from protocol.codec import decode, decode_map, encode
 from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
 from protocol.spaces import validate_space
-from protocol.transport import open_zenoh
+from protocol.transport import check_not_forked, open_zenoh
 from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible
 
 logger = logging.getLogger("covrl.client")
@@ -229,7 +229,10 @@ class SimClient:
         :raises ProtocolError: with the simulator's ``code`` and ``message`` on an err reply
         :raises SimulatorLost: when the simulator's token is gone (before or during the request)
         :raises RequestTimeout: when no reply arrives in time
+        :raises ForkedProcessError: in a process forked from the one that opened this client
+            (Zenoh would hang there): use the ``spawn`` start method
         """
+        check_not_forked()
         if self._lost.is_set():
             raise self._lost_error()
         if self._closed:

@@ -4,15 +4,59 @@ Peer mode. With explicit ``connect`` / ``listen`` endpoints multicast scouting i
 so that a process only meets the peers it was told about (tests running side by side must not
 discover each other). Without endpoints Zenoh's defaults apply: multicast scouting finds peers
 on the LAN.
+
+Zenoh's shared-memory transport is switched off in every session covrl opens: each peer
+connection that carried a message above its 3 KB threshold kept a 16 MiB segment mapped for the
+life of the process, and covrl's messages are small enough to copy.
+
+Zenoh cannot be used in a process forked from one that had opened a session (its runtime
+threads do not survive ``fork``; the child hangs for ever). :func:`open_zenoh` refuses at once
+there, with a message that says to use the ``spawn`` start method.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections.abc import Sequence
 
 import zenoh
+
+# Set once a Zenoh session was opened in this process; a child forked later inherits it.
+_opened_in_this_process = False
+_forked_after_open = False
+
+
+def _mark_fork_child() -> None:
+    """``os.register_at_fork`` hook: a child forked after Zenoh started cannot use Zenoh."""
+    global _forked_after_open
+    if _opened_in_this_process:
+        _forked_after_open = True
+
+
+os.register_at_fork(after_in_child=_mark_fork_child)
+
+FORK_MESSAGE = (
+    "this process was forked from one that had already opened Zenoh (a SimClient, a "
+    "RemoteCoverageEnv, a simulator), and Zenoh's runtime does not survive fork: it would hang "
+    "for ever. Start worker processes with the 'spawn' start method instead, e.g. "
+    "gymnasium AsyncVectorEnv(..., context='spawn'), stable-baselines3 "
+    "SubprocVecEnv(..., start_method='spawn'), multiprocessing.get_context('spawn')"
+)
+
+
+class ForkedProcessError(RuntimeError):
+    """Zenoh was asked for in a process forked after its parent had opened Zenoh."""
+
+
+def check_not_forked() -> None:
+    """Raise :class:`ForkedProcessError` when this process cannot use Zenoh (see the module doc).
+
+    :raises ForkedProcessError: saying to use the ``spawn`` start method
+    """
+    if _forked_after_open:
+        raise ForkedProcessError(FORK_MESSAGE)
 
 # Protocols whose address is HOST:PORT (checked here: Zenoh accepts a missing or bad port).
 _IP_PROTOCOLS = frozenset(("tcp", "udp", "tls", "quic", "ws"))
@@ -83,12 +127,18 @@ def make_config(
     connect: str | Sequence[str] | None = None,
     listen: str | Sequence[str] | None = None,
     config_file: str | None = None,
+    max_message_size: int | None = None,
 ) -> zenoh.Config:
     """Build the Zenoh configuration used by :func:`open_zenoh`.
+
+    Shared memory is always switched off (see the module doc).
 
     :param connect: endpoints to connect to (a string or a list of strings)
     :param listen: endpoints to listen on
     :param config_file: a Zenoh JSON5 configuration file; ``connect``/``listen`` are added on top
+    :param max_message_size: cap on the size of one received Zenoh message, in bytes
+        (``transport.link.rx.max_message_size``; Zenoh's default is 1 GiB): a larger message is
+        dropped before it is buffered. A smaller cap in ``config_file`` is kept.
     :return: the configuration
     :raises ValueError: on a malformed endpoint (the message names it) or an unreadable file
     """
@@ -115,6 +165,13 @@ def make_config(
         _add_endpoints(config, "listen/endpoints", listen_list, mode, keep)
     if connect_list or listen_list:
         config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("transport/shared_memory/enabled", "false")
+    if max_message_size is not None:
+        if isinstance(max_message_size, bool) or not isinstance(max_message_size, int) or max_message_size < 1:
+            raise ValueError(f"max_message_size must be a positive number of bytes, got {max_message_size!r}")
+        current = _get(config, "transport/link/rx/max_message_size")
+        if not isinstance(current, int) or current > max_message_size:
+            config.insert_json5("transport/link/rx/max_message_size", str(max_message_size))
     return config
 
 
@@ -122,19 +179,25 @@ def open_zenoh(
     connect: str | Sequence[str] | None = None,
     listen: str | Sequence[str] | None = None,
     config_file: str | None = None,
+    max_message_size: int | None = None,
 ) -> zenoh.Session:
-    """Open a Zenoh session in peer mode.
+    """Open a Zenoh session in peer mode (shared memory off).
 
     :param connect: endpoints to connect to, e.g. ``["tcp/127.0.0.1:7447"]`` (a string is
         accepted for a single endpoint)
     :param listen: endpoints to listen on, e.g. ``["tcp/0.0.0.0:7447"]``
     :param config_file: a Zenoh JSON5 configuration file, loaded first; ``connect`` and
         ``listen`` are then added to its endpoints
+    :param max_message_size: cap on one received message, in bytes (see :func:`make_config`)
     :return: the open session (close it with ``session.close()``)
     :raises ValueError: on a malformed endpoint or an unusable configuration; the message
         names the culprit
+    :raises ForkedProcessError: in a process forked after its parent had opened Zenoh
     """
-    config = make_config(connect, listen, config_file)
+    global _opened_in_this_process
+    check_not_forked()
+    config = make_config(connect, listen, config_file, max_message_size)
+    _opened_in_this_process = True
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:

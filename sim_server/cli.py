@@ -23,6 +23,13 @@ from protocol.keys import validate_id
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 DEFAULT_ROUTER_LISTEN = "tcp/0.0.0.0:7447"
+# The Zenoh message cap of a simulator is its --max-request-bytes plus this much for the
+# request's framing, so that a request just above the limit still gets a ``too_large`` reply
+# and anything much larger is dropped by Zenoh before it is buffered.
+ZENOH_MESSAGE_HEADROOM = 64 * 1024
+# The Zenoh message cap of ``covrl router`` (a smaller one in its configuration file is kept);
+# Zenoh's own default is 1 GiB.
+ROUTER_MAX_MESSAGE_SIZE = 16 * 1024 * 1024
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
@@ -154,7 +161,10 @@ def run_serve(args: argparse.Namespace) -> int:
     logger = logging.getLogger("covrl.sim")
     sim_id = args.id or f"sim-{secrets.token_hex(4)}"
     try:
-        zsession = open_zenoh(connect=args.connect, listen=args.listen, config_file=args.zenoh_config)
+        zsession = open_zenoh(
+            connect=args.connect, listen=args.listen, config_file=args.zenoh_config,
+            max_message_size=args.max_request_bytes + ZENOH_MESSAGE_HEADROOM,
+        )
     except ValueError as exc:
         print(f"covrl sim serve: {exc}", file=sys.stderr)
         return 2
@@ -330,7 +340,7 @@ def run_router(args: argparse.Namespace) -> int:
     logger = logging.getLogger("covrl.router")
     listen = args.listen or ([] if args.zenoh_config else [DEFAULT_ROUTER_LISTEN])
     try:
-        config = make_config(listen=listen, config_file=args.zenoh_config)
+        config = make_config(listen=listen, config_file=args.zenoh_config, max_message_size=ROUTER_MAX_MESSAGE_SIZE)
         config.insert_json5("mode", '"router"')
         zsession = zenoh.open(config)
     except (ValueError, zenoh.ZError) as exc:
