@@ -20,6 +20,7 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from covrl.files import write_atomic
@@ -34,12 +35,21 @@ def save_checkpoint(model: BaseAlgorithm, path: str | Path, settings: dict[str, 
 
     :param model: the SB3 model.
     :param path: the target ``.zip`` path; parent directories are created.
-    :param settings: JSON-serialisable settings; ``num_timesteps`` is added from the model.
+    :param settings: JSON-serialisable settings; ``num_timesteps`` is added from the model, and
+        ``training``: the mean reward and length of its last episodes (SB3's ``ep_info_buffer``,
+        the paper's training indicators ``rollout/ep_rew_mean`` and ``rollout/ep_len_mean``).
     :return: the path written.
     """
     buffer = io.BytesIO()
     model.save(buffer)
     stored = dict(settings, num_timesteps=int(model.num_timesteps))
+    episodes = list(getattr(model, "ep_info_buffer", None) or [])
+    if episodes:
+        stored["training"] = {
+            "episodes": len(episodes),
+            "ep_rew_mean": float(np.mean([e["r"] for e in episodes])),
+            "ep_len_mean": float(np.mean([e["l"] for e in episodes])),
+        }
     with zipfile.ZipFile(buffer, mode="a") as archive:
         archive.writestr(SETTINGS_ENTRY, json.dumps(stored, indent=2, sort_keys=True))
     return write_atomic(path, buffer.getvalue())
