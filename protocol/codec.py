@@ -11,6 +11,7 @@ Decoded arrays are zero-copy, **read-only** views on the received bytes
 
 from __future__ import annotations
 
+import reprlib
 import threading
 from typing import Any
 
@@ -28,6 +29,12 @@ _DTYPES: dict[str, np.dtype] = {name: np.dtype(name) for name in ALLOWED_DTYPES}
 _WIRE_NAMES: dict[np.dtype, str] = {dtype: name for name, dtype in _DTYPES.items()}
 # One msgpack Packer per thread (the server encodes on several Zenoh threads at once).
 _packers = threading.local()
+# The deepest nesting a decoded value may have (PROTOCOL.md section 1): the payload's map is
+# level 1, each map or array inside another adds a level, an Array counts as one level.
+MAX_DEPTH = 32
+# Short reprs for error messages: never deep (a deeply nested value must not blow the stack).
+_short = reprlib.Repr()
+_short.maxlevel, _short.maxstring, _short.maxother = 3, 60, 60
 
 
 def _to_wire_dtype(obj: np.ndarray) -> tuple[np.ndarray, str]:
@@ -77,7 +84,25 @@ def encode(obj: Any) -> bytes:
 def _bad_array(obj: dict, reason: str) -> ProtocolError:
     shown = {k: (f"<{len(v)} bytes>" if k == "data" and isinstance(v, bytes) else v)
              for k, v in obj.items()}
-    return ProtocolError("bad_request", f"malformed Array {shown!r:.200}: {reason}")
+    return ProtocolError("bad_request", f"malformed Array {_short.repr(shown)}: {reason}")
+
+
+def _check_depth(value: Any) -> None:
+    """Refuse a decoded value nested deeper than :data:`MAX_DEPTH` (walked without recursion).
+
+    :raises ProtocolError: code ``bad_request`` naming the limit
+    """
+    pending = [(value, 1)]
+    while pending:
+        item, depth = pending.pop()
+        children = item.values() if isinstance(item, dict) else item
+        if depth > MAX_DEPTH:
+            raise ProtocolError(
+                "bad_request",
+                f"payload is nested more than {MAX_DEPTH} levels deep (maps and arrays); "
+                "send a flatter value (no protocol message needs more than a few levels)",
+            )
+        pending.extend((child, depth + 1) for child in children if isinstance(child, (dict, list)))
 
 
 def _object_hook(obj: dict) -> Any:
@@ -113,10 +138,11 @@ def decode(data: bytes | bytearray | memoryview) -> Any:
     :param data: the encoded bytes (exactly one MessagePack value)
     :return: the decoded value; arrays are read-only views on ``data``
     :raises ProtocolError: code ``bad_request`` when ``data`` is not exactly one MessagePack
-        value (with string map keys) or holds a malformed Array
+        value (with string map keys), holds a malformed Array, or is nested more than
+        :data:`MAX_DEPTH` levels deep
     """
     try:
-        return msgpack.unpackb(data, raw=False, object_hook=_object_hook)
+        value = msgpack.unpackb(data, raw=False, object_hook=_object_hook)
     except ProtocolError:
         raise
     except Exception as exc:  # msgpack raises several types (ExtraData, ValueError, ...)
@@ -125,6 +151,9 @@ def decode(data: bytes | bytearray | memoryview) -> Any:
             f"payload is not a valid MessagePack value ({type(exc).__name__}: {exc}); "
             "send one MessagePack map encoded with bin for bytes and str for text",
         ) from None
+    if isinstance(value, (dict, list)):
+        _check_depth(value)
+    return value
 
 
 def decode_map(data: bytes | bytearray | memoryview, what: str = "request") -> dict[str, Any]:
@@ -139,6 +168,6 @@ def decode_map(data: bytes | bytearray | memoryview, what: str = "request") -> d
     if not isinstance(obj, dict):
         raise ProtocolError(
             "bad_request",
-            f"the {what} must be a MessagePack map, got {type(obj).__name__}: {obj!r:.100}",
+            f"the {what} must be a MessagePack map, got {type(obj).__name__}: {_short.repr(obj)}",
         )
     return obj

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from protocol.codec import ALLOWED_DTYPES, decode, decode_map, encode
+from protocol.codec import ALLOWED_DTYPES, MAX_DEPTH, decode, decode_map, encode
 from protocol.errors import ProtocolError
 
 
@@ -218,6 +218,40 @@ def test_non_string_map_keys_are_bad_request():
     with pytest.raises(ProtocolError) as info:
         decode_map(msgpack.packb({1: "x"}))
     assert info.value.code == "bad_request"
+
+
+def nested_lists(levels: int) -> bytes:
+    """MessagePack bytes of ``levels`` one-element arrays nested around a nil (packb refuses
+    to nest this deep itself)."""
+    return b"\x91" * levels + b"\xc0"
+
+
+def test_values_nested_up_to_the_limit_decode():
+    payload = b"\x81" + msgpack.packb("x") + nested_lists(MAX_DEPTH - 1)  # {"x": [[...]]}: MAX_DEPTH levels
+    value = decode_map(payload)
+    for _ in range(MAX_DEPTH):
+        value = value["x"] if isinstance(value, dict) else value[0]
+    assert value is None
+
+
+def test_an_array_counts_as_one_level():
+    value = {"x": []}
+    inner = value["x"]
+    for _ in range(MAX_DEPTH - 3):
+        inner.append([])
+        inner = inner[0]
+    inner.append(np.arange(3))  # the map, MAX_DEPTH - 2 lists, then the Array: MAX_DEPTH levels
+    assert decode_map(encode(value)) is not None
+
+
+@pytest.mark.parametrize("levels", [MAX_DEPTH + 1, 100, 1000, 1023, 5000])
+def test_deeper_nesting_is_bad_request_naming_the_limit(levels):
+    """Issue 12: 1,000-deep arrays once got internal (a RecursionError formatting the message)."""
+    for payload in (nested_lists(levels), b"\x81" + msgpack.packb("x") + nested_lists(levels - 1)):
+        with pytest.raises(ProtocolError) as info:
+            decode_map(payload)
+        assert info.value.code == "bad_request"
+        assert levels > 1024 or f"more than {MAX_DEPTH} levels" in info.value.message
 
 
 def test_decode_accepts_bytes_like_inputs():
