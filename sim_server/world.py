@@ -34,6 +34,8 @@ placed on its cell when its rays are cast (nothing else reads the body's positio
 
 from __future__ import annotations
 
+import reprlib
+
 import numpy as np
 
 from protocol.errors import ProtocolError
@@ -62,18 +64,19 @@ def _fresh_move_memory(width: int, height: int) -> np.ndarray:
     return np.where(inside, _UNKNOWN, _OFF_GRID).astype(np.int8)
 
 
-def _as_array(value: object, code: str, what: str) -> np.ndarray:
-    """``value`` (a list from the wire, or already an Array) as a NumPy array.
+def _list_of_ints(values: list, low: int, high: int, code: str, what: str) -> np.ndarray:
+    """A list from the wire whose items must all be integers in ``low..high``, as an int64 array.
 
-    :raises ProtocolError: ``code`` with message ``what`` when ``value`` is a ragged or nested list
-        NumPy cannot turn into an array.
+    Booleans, floats (even integral ones such as 2.0), strings and nested lists are refused:
+    PROTOCOL.md 1.3 takes a list of integers as an Array would be taken, nothing looser.
+
+    :raises ProtocolError: ``code``, with ``what`` and the first offending item.
     """
-    if isinstance(value, np.ndarray):
-        return value
-    try:
-        return np.asarray(value)
-    except (ValueError, TypeError, OverflowError):
-        raise ProtocolError(code, f"{what}; got a ragged or nested list {value!r:.60}") from None
+    for position, value in enumerate(values):
+        # np.integer: in-process callers pass lists of NumPy integers (the wire only has int).
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+            raise ProtocolError(code, f"{what}; item {position} is {reprlib.repr(value)}")
+    return np.array(values, dtype=np.int64)
 
 
 class CoverageWorld:
@@ -160,13 +163,13 @@ class CoverageWorld:
     def _check_index(self, index: list[int] | np.ndarray | None) -> np.ndarray:
         if index is None:
             return self._env_index.copy()
-        index = _as_array(index, "bad_request", "reset field 'index' must be null or a flat list of environment numbers")
+        what = f"reset field 'index' must be null or a non-empty list or Array of distinct environments in 0..{self.num_envs - 1}"
+        if isinstance(index, list):
+            index = _list_of_ints(index, 0, self.num_envs - 1, "bad_request", what)
         if index.ndim != 1 or index.size == 0 or not np.issubdtype(index.dtype, np.integer):
-            raise ProtocolError("bad_request", "reset field 'index' must be null or a non-empty flat list of environment numbers")
+            raise ProtocolError("bad_request", what)
         if index.min() < 0 or index.max() >= self.num_envs or len(np.unique(index)) != len(index):
-            raise ProtocolError(
-                "bad_request", f"reset field 'index' must list distinct environments in 0..{self.num_envs - 1}"
-            )
+            raise ProtocolError("bad_request", what)
         return index.astype(np.int64)
 
     def _draw_scenario(self) -> Scenario:
@@ -273,30 +276,38 @@ class CoverageWorld:
                 self.ended[done] = True
         return reply
 
-    def _check_actions(self, actions: object) -> np.ndarray:
-        actions = _as_array(actions, "invalid_action", "step field 'actions' must be a flat list or Array of integers")
-        if actions.ndim != 1:
+    def _check_actions(self, actions: list | np.ndarray) -> np.ndarray:
+        """The actions of a step as int64, checked in the order of PROTOCOL.md 4.4:
+        ``wrong_action_count``, then ``invalid_action``, then ``needs_reset``."""
+        if isinstance(actions, list):  # a list of lists is two-dimensional, like an Array of shape [n, m]
+            count = None if actions and all(isinstance(a, list) for a in actions) else len(actions)
+        else:
+            count = actions.shape[0] if actions.ndim == 1 else None
+        if count is None:
             raise ProtocolError(
                 "wrong_action_count",
                 f"step field 'actions' must be one-dimensional, one action per environment ({self.num_envs}); "
-                f"got shape {list(actions.shape)}",
+                f"got {'a list of lists' if isinstance(actions, list) else f'shape {list(actions.shape)}'}",
             )
-        if actions.shape[0] != self.num_envs:
+        if count != self.num_envs:
             raise ProtocolError(
                 "wrong_action_count",
-                f"the session has {self.num_envs} environments, the step sent {actions.size} actions; send one per environment",
+                f"the session has {self.num_envs} environments, the step sent {count} actions; send one per environment",
             )
-        if actions.dtype.kind not in "iu":  # signed or unsigned integers
-            raise ProtocolError("invalid_action", f"step field 'actions' must hold integers, got dtype {actions.dtype}")
-        checked = actions.astype(np.int64)
-        # One test for both bounds: a value in 0..3 has no bit outside 0b11 (a negative one has,
-        # and so has an unsigned one too large for int64, which wraps to a negative).
-        if (checked & ~(len(MOVES) - 1)).any():
-            bad = np.flatnonzero((actions < 0) | (actions >= len(MOVES)))
-            raise ProtocolError(
-                "invalid_action",
-                f"action {int(actions[bad[0]])} of environment {int(bad[0])} is outside Discrete({len(MOVES)}) (0 east, 1 west, 2 north, 3 south)",
-            )
+        space = f"actions are integers in Discrete({len(MOVES)}) (0 east, 1 west, 2 north, 3 south)"
+        if isinstance(actions, list):
+            checked = _list_of_ints(actions, 0, len(MOVES) - 1, "invalid_action", f"step field 'actions': {space}")
+        elif actions.dtype.kind not in "iu":  # signed or unsigned integers
+            raise ProtocolError("invalid_action", f"step field 'actions' must hold integers, got dtype {actions.dtype}; {space}")
+        else:
+            checked = actions.astype(np.int64)
+            # One test for both bounds: a value in 0..3 has no bit outside 0b11 (a negative one has,
+            # and so has an unsigned one too large for int64, which wraps to a negative).
+            if (checked & ~(len(MOVES) - 1)).any():
+                bad = np.flatnonzero((actions < 0) | (actions >= len(MOVES)))
+                raise ProtocolError(
+                    "invalid_action", f"action {int(actions[bad[0]])} of environment {int(bad[0])} is outside the space: {space}"
+                )
         if self.ended.any():
             ended = np.flatnonzero(self.ended)
             raise ProtocolError(
