@@ -37,9 +37,9 @@ import msgpack
 import numpy as np
 import zenoh
 
-PROTOCOL_VERSION = "1.0.0"
+PROTOCOL_VERSION = "1.3.0"
 SIMULATOR_NAME = "minimal_sim"
-SIMULATOR_VERSION = "1.0.0"
+SIMULATOR_VERSION = "1.3.0"
 # The optional features of section 4.1 this simulator implements.
 CAPABILITIES = ["autoreset", "scenarios", "seeding"]
 OBSERVATION_PRESETS = ["paper"]
@@ -51,6 +51,7 @@ MOVES = [(1, 0), (-1, 0), (0, 1), (0, -1)]
 RAYS = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)]
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+MAX_NESTING = 32  # section 1: a payload nested deeper is bad_request
 CLOSED_MEMORY_SECONDS = 3600.0  # section 4.5: remember closed session ids for an hour
 LOAD_WINDOW_SECONDS = 10.0  # status reports steps_per_second over this window
 
@@ -151,7 +152,28 @@ def decode_request(payload: bytes, max_request_bytes: int) -> dict:
         ) from None
     if not isinstance(request, dict):
         raise ProtocolError("bad_request", f"request must be a MessagePack map, got {type(request).__name__}")
+    check_nesting(request)
     return from_wire(request)
+
+
+def check_nesting(request: dict) -> None:
+    """Section 1: refuse a payload nested more than 32 levels deep with ``bad_request``.
+
+    The request map is level 1, each map or array inside another adds one, an Array map counts
+    as one level. The walk keeps its own stack: a deep payload must not exhaust Python's.
+    """
+    pending = [(request, 1)]
+    while pending:
+        value, depth = pending.pop()
+        if depth > MAX_NESTING:
+            raise ProtocolError("bad_request", f"request is nested more than {MAX_NESTING} levels deep; send a flatter one")
+        if isinstance(value, dict) and set(value) != ARRAY_KEYS:
+            children = value.values()
+        elif isinstance(value, list):
+            children = value
+        else:
+            continue
+        pending.extend((child, depth + 1) for child in children if isinstance(child, (dict, list)))
 
 
 def require(request: dict, key: str, kind: type | tuple[type, ...]) -> Any:
@@ -380,11 +402,10 @@ def validate_settings(given: dict, max_envs: int) -> dict:
             if key not in given:
                 settings[key] = scenarios[0].get(key)
 
-    def integer(key: str, low: int, high: int) -> None:
-        if not is_int(settings[key]) or not low <= settings[key] <= high:
-            raise ProtocolError(
-                "invalid_settings", f"{key} must be an integer in {low}..{high}, got {settings[key]!r}"
-            )
+    def integer(key: str, low: int, high: int, value: Any = None) -> None:
+        value = settings[key] if value is None else value
+        if not is_int(value) or not low <= value <= high:
+            raise ProtocolError("invalid_settings", f"{key} must be an integer in {low}..{high}, got {value!r}")
 
     def choice(key: str, options: list[str]) -> None:
         if not isinstance(settings[key], str) or settings[key] not in options:
@@ -392,7 +413,15 @@ def validate_settings(given: dict, max_envs: int) -> dict:
 
     integer("width", 2, 64)
     integer("height", 2, 64)
-    integer("obstacles", 0, settings["width"] * settings["height"] - 2)
+    most = settings["width"] * settings["height"] - 2
+    if isinstance(settings["obstacles"], list):  # [low, high]: each layout draws its count (1.1)
+        if len(settings["obstacles"]) != 2:
+            raise ProtocolError("invalid_settings", f"obstacles must be an integer or [low, high], got {settings['obstacles']!r}")
+        low, high = settings["obstacles"]
+        integer("obstacles low", 0, most, low)
+        integer("obstacles high", low if is_int(low) else 0, most, high)
+    else:
+        integer("obstacles", 0, most)
     integer("num_envs", 1, max_envs)
     integer("max_steps", 1, 2**31 - 1)
     if settings["seed"] is not None:
@@ -409,6 +438,33 @@ def validate_settings(given: dict, max_envs: int) -> dict:
         for scenario in settings["scenarios"]:
             parse_scenario(scenario, settings["width"], settings["height"])
     return settings
+
+
+def check_actions(actions: np.ndarray | list, num_envs: int) -> list[int]:
+    """Section 4.4: one integer in 0..3 per environment, as an Array or a flat list.
+
+    The count is checked first (``wrong_action_count``: an Array of another shape, a list of
+    lists, or too few or many), then the values (``invalid_action``: anything but an integer in
+    0..3, so 1.7, 2.0 and true too).
+    """
+    if isinstance(actions, np.ndarray):
+        if actions.ndim != 1 or len(actions) != num_envs:
+            raise ProtocolError(
+                "wrong_action_count", f"got actions of shape {list(actions.shape)}, send one per environment ({num_envs})"
+            )
+        if actions.dtype.kind not in "iu":
+            raise ProtocolError("invalid_action", f"actions must be integers, got dtype {actions.dtype.str}")
+        values = actions.tolist()
+    else:
+        if actions and all(isinstance(a, list) for a in actions):
+            raise ProtocolError("wrong_action_count", f"actions must be flat, one per environment ({num_envs}); got a list of lists")
+        if len(actions) != num_envs:
+            raise ProtocolError("wrong_action_count", f"got {len(actions)} actions, send one per environment ({num_envs})")
+        values = actions
+    bad = [a for a in values if not is_int(a) or not 0 <= a < len(MOVES)]
+    if bad:
+        raise ProtocolError("invalid_action", f"actions must be integers in 0..3 (Discrete(4)), got {bad[:4]!r:.80}")
+    return values
 
 
 class Session:
@@ -439,7 +495,10 @@ class Session:
         """The layout for the next episode of environment ``i`` (section 7)."""
         if self.scenarios is None:
             s = self.settings
-            return random_layout(self.rng, s["width"], s["height"], s["obstacles"], s["completable"])
+            count = s["obstacles"]
+            if isinstance(count, list):  # [low, high]: uniformly in low..high
+                count = int(self.rng.integers(count[0], count[1] + 1))
+            return random_layout(self.rng, s["width"], s["height"], count, s["completable"])
         if i in self.first_deal:  # the first reset of environment i takes scenario i
             self.first_deal.discard(i)
             return self.scenarios[i % len(self.scenarios)]
@@ -461,23 +520,19 @@ class Session:
         info["scenario"] = [env.layout.to_scenario() for env in envs]
         return {"obs": self.observations(envs), "info": info, "index": np.array(indices, dtype="<i4")}
 
-    def step(self, actions: np.ndarray) -> dict:
-        """Step every environment once; the reply of section 4.4. A rejected step changes nothing."""
+    def step(self, actions: np.ndarray | list) -> dict:
+        """Step every environment once; the reply of section 4.4. A rejected step changes nothing.
+
+        The checks run in the order of section 4.4: the count, the values, then the episodes.
+        """
+        actions = check_actions(actions, self.num_envs)
         if any(env.layout is None for env in self.envs):
             raise ProtocolError("needs_reset", "this session was never reset: send reset before step")
-        if actions.ndim != 1 or len(actions) != self.num_envs:
-            raise ProtocolError(
-                "wrong_action_count",
-                f"got actions of shape {list(actions.shape)}, send one per environment ({self.num_envs})",
-            )
-        bad = [int(a) for a in actions if not 0 <= int(a) < len(MOVES)]
-        if bad:
-            raise ProtocolError("invalid_action", f"actions must be in 0..3 (Discrete(4)), got {bad}")
         ended = [i for i, env in enumerate(self.envs) if env.ended]
         if ended:  # only possible with autoreset false
             raise ProtocolError("needs_reset", f"environments {ended} ended: reset index={ended} first")
 
-        results = [env.step(int(a)) for env, a in zip(self.envs, actions)]
+        results = [env.step(a) for env, a in zip(self.envs, actions)]
         self.steps += self.num_envs
         reply = {
             "obs": self.observations(self.envs),
@@ -657,7 +712,10 @@ class MinimalSimulator:
         client = require_id(request, "client")
         if client not in self.greeted:
             raise ProtocolError("no_handshake", f"client {client!r} has not sent hello; send hello before create")
-        settings = validate_settings(require(request, "settings", dict), self.limits["max_envs_per_session"])
+        given = request.get("settings")  # left out or null: the defaults
+        if given is not None and not isinstance(given, dict):
+            raise ProtocolError("bad_request", f"field 'settings' must be a map, got {type(given).__name__}")
+        settings = validate_settings(given or {}, self.limits["max_envs_per_session"])
         if len(self.sessions) >= self.limits["max_sessions"]:
             raise ProtocolError(
                 "limit_reached", f"this simulator holds {len(self.sessions)} sessions already; close one first"
@@ -693,13 +751,7 @@ class MinimalSimulator:
     def step(self, request: dict) -> dict:
         """Section 4.4: step every environment of the session once."""
         session = self.session_of(request)
-        try:
-            actions = np.asarray(require(request, "actions", (np.ndarray, list)))
-        except ValueError:  # a ragged list such as [[0], 1]
-            raise ProtocolError("invalid_action", "actions must be a flat list or Array of integers") from None
-        if actions.dtype.kind not in "iu" and actions.size > 0:
-            raise ProtocolError("invalid_action", f"actions must be integers, got dtype {actions.dtype.str}")
-        reply = session.step(actions.astype(np.int64))
+        reply = session.step(require(request, "actions", (np.ndarray, list)))
         now = time.time()
         self.recent_steps.append((now, session.num_envs))
         while now - self.recent_steps[0][0] > LOAD_WINDOW_SECONDS:
