@@ -7,7 +7,7 @@ import re
 from protocol.errors import ProtocolError
 
 # The protocol version this implementation speaks.
-PROTOCOL_VERSION: str = "1.2.0"
+PROTOCOL_VERSION: str = "1.3.0"
 
 # Every capability flag defined by protocol 1.0 (a simulator lists the ones it supports).
 CAPABILITIES: tuple[str, ...] = ("autoreset", "scenarios", "seeding", "stream", "action_mask")

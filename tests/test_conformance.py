@@ -4,7 +4,10 @@
   (``examples/minimal_sim/minimal_sim.py``) must pass every check;
 - ``covrl conformance`` as a command exits 0 and prints the checks;
 - a deliberately broken queryable, and the example simulator with its seeding broken, make the
-  suite fail and name the failing checks (so a passing run means something).
+  suite fail and name the failing checks (so a passing run means something);
+- a simulator whose paper observation has another shape fails with messages, never a crash, and
+  any exception inside a check becomes a FAIL of that check alone;
+- a simulator that announces protocol 1.2 still works with this (1.3) client and suite.
 """
 
 from __future__ import annotations
@@ -18,14 +21,18 @@ import signal
 import subprocess
 import sys
 import threading
+from contextlib import contextmanager
 from typing import Any, Callable, Iterator
 
+import numpy as np
 import pytest
 import zenoh
 
 from conftest import REPO_ROOT, free_port, unique_id
 from protocol.codec import encode
+from protocol.client import SimClient
 from protocol.conformance import CheckFailed, CheckResult, ConformanceSuite, all_passed, format_results, run_conformance
+from protocol.conformance.discovery import check_discovery
 from protocol.keys import rpc_queryable, sim_token
 from protocol.transport import open_zenoh
 from protocol.version import PROTOCOL_VERSION
@@ -228,7 +235,7 @@ def test_suite_reports_a_silent_operation() -> None:
         zsession = open_zenoh(connect=[endpoint])
         try:
             suite = ConformanceSuite(zsession, sim_id, timeout=0.5)
-            suite.check_discovery()  # waits until the broken simulator is visible
+            check_discovery(suite)  # waits until the broken simulator is visible
             assert suite.rpc.call("hello", {}).ok
             with pytest.raises(CheckFailed, match="no reply to 'step' within 0.5 s"):
                 suite.rpc.call("step", {"client": "x"})
@@ -250,33 +257,110 @@ def load_minimal_sim_module() -> Any:
     return module
 
 
+@contextmanager
+def serve_minimal_variant(**replaced: Any) -> Iterator[tuple[str, str]]:
+    """Serve the example simulator in this process with some of its module attributes replaced
+    (looked up at call time, e.g. ``Session``); yield ``(endpoint, sim_id)``.
+
+    A replacement that is a function (not a class) is called with the loaded module and its
+    result used, so that it can build on the module's own classes.
+    """
+    minimal = load_minimal_sim_module()
+    replaced = {name: (value(minimal) if callable(value) and not isinstance(value, type) else value)
+                for name, value in replaced.items()}
+    endpoint, sim_id = f"tcp/127.0.0.1:{free_port()}", unique_id("variant")
+    server_session = zenoh.open(minimal.zenoh_config([endpoint], []))
+    for name, value in replaced.items():
+        setattr(minimal, name, value)
+    try:
+        minimal.MinimalSimulator(server_session, sim_id)
+        yield endpoint, sim_id
+    finally:
+        server_session.close()
+
+
 def test_suite_names_exactly_the_broken_rule() -> None:
     """The example simulator with seeding broken (reset seeds ignored, fresh entropy each session)
     fails the seeding checks and nothing else."""
-    minimal = load_minimal_sim_module()
 
-    class UnseededSession(minimal.Session):
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            super().__init__(*args, **kwargs)
-            self.rng = minimal.np.random.default_rng()  # ignores the seed setting
+    def unseeded_session(minimal: Any) -> type:
+        class UnseededSession(minimal.Session):
+            def __init__(self, *args: Any, **kwargs: Any) -> None:
+                super().__init__(*args, **kwargs)
+                self.rng = minimal.np.random.default_rng()  # ignores the seed setting
 
-        def reset(self, seed: int | None, index: list[int] | None) -> dict:
-            return super().reset(None, index)  # ignores reset seeds
+            def reset(self, seed: int | None, index: list[int] | None) -> dict:
+                return super().reset(None, index)  # ignores reset seeds
 
-    endpoint, sim_id = f"tcp/127.0.0.1:{free_port()}", unique_id("unseeded")
-    server_session = zenoh.open(minimal.zenoh_config([endpoint], []))
-    original = minimal.Session
-    minimal.Session = UnseededSession  # MinimalSimulator.create looks the class up at call time
-    try:
-        minimal.MinimalSimulator(server_session, sim_id)
+        return UnseededSession
+
+    with serve_minimal_variant(Session=unseeded_session) as (endpoint, sim_id):
         results = run_conformance(endpoint, sim_id=sim_id)
-    finally:
-        minimal.Session = original
-        server_session.close()
     failed = {r.name for r in results if not r.passed}
     assert failed == {"seeding", "rejected_step_changes_nothing"}, format_results(results)
     reason = next(r.reason for r in results if r.name == "seeding")
     assert "same seed 12345" in reason
+
+
+def test_a_wider_paper_observation_fails_with_messages_not_a_crash() -> None:
+    """The example simulator declaring (and sending) a paper observation of shape (12,): the suite
+    runs to the end, and every check comparing observations fails naming the shapes."""
+
+    def wide_session(minimal: Any) -> type:
+        narrow = minimal.Session.observations  # taken before the module's Session is replaced
+
+        class WideSession(minimal.Session):
+            @staticmethod
+            def observations(envs: list) -> np.ndarray:
+                base = narrow(envs)
+                return np.concatenate([base, np.zeros((len(envs), 1), np.float32)], axis=1)
+
+        return WideSession
+
+    def wide_space(minimal: Any) -> dict:
+        return {**minimal.OBSERVATION_SPACE, "shape": [12], "low": np.zeros(12, np.float32), "high": np.ones(12, np.float32)}
+
+    with serve_minimal_variant(Session=wide_session, OBSERVATION_SPACE=wide_space) as (endpoint, sim_id):
+        results = run_conformance(endpoint, sim_id=sim_id)
+    by_name = {r.name: r for r in results}
+    failed = {r.name for r in results if not r.passed}
+    assert {"create", "reset", "world_rules", "autoreset", "scenarios"} <= failed, format_results(results)
+    assert "got box [12] <f4" in by_name["create"].reason
+    for name in ("reset", "world_rules", "autoreset", "scenarios"):
+        assert "shape [12], section 7 gives [11]" in by_name[name].reason, by_name[name].reason
+    assert not any("unexpected" in r.reason for r in results), format_results(results)
+    assert by_name["alive_after_errors"].passed  # the checks after the failures still ran
+    assert "FAIL world_rules: " in format_results(results)
+
+
+def test_an_exception_inside_a_check_fails_that_check_alone() -> None:
+    """Whatever a check raises becomes its FAIL line with the exception and where it happened."""
+    suite = ConformanceSuite(zsession=None, sim_id="nobody")  # run_one needs no network here
+    suite.hello = {"capabilities": []}
+
+    def broken() -> str:
+        return str(np.zeros(11) + np.zeros(12))  # "operands could not be broadcast"
+
+    result = suite.run_one("broken", broken)
+    assert result.status == "FAIL"
+    assert result.reason.startswith("unexpected ValueError while checking (test_conformance.py:")
+    assert "could not be broadcast" in result.reason
+    assert suite.run_one("fine", lambda: "still runs").status == "PASS"
+
+
+def test_a_1_2_simulator_works_with_this_client_and_suite() -> None:
+    """Wire compatibility (PROTOCOL.md section 9): the example simulator announcing protocol
+    1.2.0 completes this client's handshake, trains-style steps, and passes the suite."""
+    assert PROTOCOL_VERSION == "1.3.0"
+    with serve_minimal_variant(PROTOCOL_VERSION="1.2.0") as (endpoint, sim_id):
+        with SimClient(endpoint, sim_id=sim_id) as client:
+            assert client.hello["protocol"] == "1.2.0"
+            session = client.create(num_envs=2, seed=0)
+            assert session.reset()["obs"].shape == (2, 11)
+            assert session.step(np.zeros(2, dtype=np.int64))["reward"].shape == (2,)
+        results = run_conformance(endpoint, sim_id=sim_id)
+    assert all_passed(results), failures(results)
+    assert "speaks 1.2.0" in next(r.reason for r in results if r.name == "hello")
 
 
 def test_suite_fails_a_simulator_whose_frames_carry_the_session_id() -> None:

@@ -82,8 +82,8 @@ def test_op_from_rpc_key():
 # -- versions --------------------------------------------------------------------------------
 
 def test_protocol_version_and_capabilities():
-    assert PROTOCOL_VERSION == "1.2.0"
-    assert parse_version(PROTOCOL_VERSION) == (1, 2, 0)
+    assert PROTOCOL_VERSION == "1.3.0"
+    assert parse_version(PROTOCOL_VERSION) == (1, 3, 0)
     assert CAPABILITIES == ("autoreset", "scenarios", "seeding", "stream", "action_mask")
 
 
@@ -109,6 +109,13 @@ def test_parse_version_rejects_malformed_versions(text):
 def test_minor_and_patch_differences_are_compatible(client):
     check_compatible(client, "1.0.0")
     check_compatible("1.0.0", client)
+
+
+@pytest.mark.parametrize("older", ["1.0.0", "1.1.0", "1.2.0", "1.2.5"])
+def test_this_version_talks_to_every_older_1_x(older):
+    """1.3 is a MINOR release: 1.3 clients accept 1.0-1.2 simulators and the other way round."""
+    check_compatible(PROTOCOL_VERSION, older)
+    check_compatible(older, PROTOCOL_VERSION)
 
 
 @pytest.mark.parametrize("client, server", [("2.0.0", "1.0.0"), ("1.0.0", "2.1.0"), ("0.9.0", "1.0.0")])
