@@ -199,9 +199,10 @@ def _nested_arrays(levels: int) -> bytes:
 def check_error_bad_request_nesting(h: Harness) -> str:
     """A payload nested up to 32 levels is accepted; deeper is ``bad_request``, up to the 1,000
     levels that once made simulators answer ``internal`` (1.3, sections 1 and 5)."""
-    hello = encode(h.hello_request(h.client))
-    expect(hello[0] == 0x83, "the suite's hello request is not a 3-field map")  # fixmap of 3
-    with_field = bytes([0x84]) + hello[1:] + encode("x_nested")  # the same map with a 4th field
+    fields = h.hello_request(h.client)
+    # The hello map written out by hand with one more, unknown, field last (0x80 | n: a map of n).
+    with_field = (bytes([0x80 | (len(fields) + 1)]) + b"".join(encode(k) + encode(v) for k, v in fields.items())
+                  + encode("x_nested"))
 
     def hello_nested(depth: int) -> bytes:
         """A valid hello whose unknown field makes the payload ``depth`` levels deep."""
