@@ -30,6 +30,7 @@ ZENOH_MESSAGE_HEADROOM = 64 * 1024
 # The Zenoh message cap of ``covrl router`` (a smaller one in its configuration file is kept);
 # Zenoh's own default is 1 GiB.
 ROUTER_MAX_MESSAGE_SIZE = 16 * 1024 * 1024
+SWITCH_INTERVAL_SECONDS = 0.001
 LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
@@ -126,7 +127,9 @@ def describe_endpoints(listen: list[str] | None, connect: list[str] | None, conf
 
 def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``serve``: run a simulator until SIGINT/SIGTERM."""
+    from sim_server.budget import DEFAULT_MAX_MEMORY_BYTES, DEFAULT_MAX_REQUEST_WORK
     from sim_server.server import DEFAULT_MAX_ENVS, DEFAULT_MAX_REQUEST_BYTES, DEFAULT_MAX_SESSIONS
+    from sim_server.session import DEFAULT_MAX_SESSIONS_PER_CLIENT
 
     parser = subparsers.add_parser(
         "serve",
@@ -140,7 +143,10 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration file (endpoints above are added to it)")
     parser.add_argument("--max-sessions", type=_positive_int, default=DEFAULT_MAX_SESSIONS, metavar="N", help="most sessions open at once (default %(default)s)")
     parser.add_argument("--max-envs", type=_positive_int, default=DEFAULT_MAX_ENVS, metavar="N", help="most environments per session (default %(default)s)")
-    parser.add_argument("--max-request-bytes", type=_positive_int, default=DEFAULT_MAX_REQUEST_BYTES, metavar="N", help="largest request payload accepted (default %(default)s)")
+    parser.add_argument("--max-request-bytes", type=_positive_int, default=DEFAULT_MAX_REQUEST_BYTES, metavar="N", help="largest request payload accepted; Zenoh drops messages over N + 64 KiB (default %(default)s)")
+    parser.add_argument("--max-sessions-per-client", type=_positive_int, default=DEFAULT_MAX_SESSIONS_PER_CLIENT, metavar="N", help="most sessions one client may hold (default %(default)s)")
+    parser.add_argument("--max-request-work", type=_positive_int, default=DEFAULT_MAX_REQUEST_WORK, metavar="UNITS", help="work budget of one request: a session whose full reset costs more (cells + 50 per obstacle + layout draws, per environment) is refused (default %(default)s)")
+    parser.add_argument("--max-memory-mb", type=_positive_int, default=DEFAULT_MAX_MEMORY_BYTES // (1024 * 1024), metavar="MB", help="memory budget of all sessions together, estimated at create (default %(default)s)")
     parser.add_argument("--log-level", choices=LOG_LEVELS, default="info", help="log level of the stderr log (default %(default)s)")
     parser.set_defaults(func=run_serve)
     return parser
@@ -159,6 +165,9 @@ def run_serve(args: argparse.Namespace) -> int:
     stop = StopSignal()
     _setup_logging(args.log_level)
     logger = logging.getLogger("covrl.sim")
+    # Light requests run on Zenoh's threads while a heavy one runs on the scheduler's worker:
+    # a shorter GIL switch interval (default 5 ms) lets them through sooner.
+    sys.setswitchinterval(SWITCH_INTERVAL_SECONDS)
     sim_id = args.id or f"sim-{secrets.token_hex(4)}"
     try:
         zsession = open_zenoh(
@@ -174,6 +183,9 @@ def run_serve(args: argparse.Namespace) -> int:
         max_sessions=args.max_sessions,
         max_envs=args.max_envs,
         max_request_bytes=args.max_request_bytes,
+        max_sessions_per_client=args.max_sessions_per_client,
+        max_request_work=args.max_request_work,
+        max_memory_bytes=args.max_memory_mb * 1024 * 1024,
     )
     try:
         server.start()

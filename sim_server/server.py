@@ -7,10 +7,16 @@ never stop the server: unexpected exceptions become ``internal`` errors (logged 
 traceback).
 
 Besides the queryable the server declares its liveliness token ``covrl/alive/sim/{sim}``
-(discovery), watches the client tokens ``covrl/alive/client/*`` (the sessions of a client whose
-token disappears are closed), and declares one stream publisher per session, on the session's
-own random stream id (never the session id), that publishes a Frame after each step and reset,
-but only while a subscriber matches.
+(discovery), watches the client tokens ``covrl/alive/client/*`` (a client must hold one to
+create a session, and the sessions of a client whose token disappears are closed), and declares
+one stream publisher per session, on the session's own random stream id (never the session id),
+that publishes a Frame after each step and reset, but only while a subscriber matches.
+
+Sharing: every session is checked against the simulator's budgets at ``create``
+(:mod:`sim_server.budget`: work per request, memory of all sessions, sessions per client).
+Light requests are answered at once on Zenoh's threads; ``create`` and the requests of heavy
+sessions are served one at a time, clients in turn (:mod:`sim_server.scheduler`), so no
+request holds up the light requests of others.
 
 Zenoh runs callbacks on its own threads, possibly several at once: the session table has its
 own lock and each session a lock that serialises its ``step``, ``reset`` and ``close``.
@@ -22,6 +28,7 @@ import importlib.metadata
 import logging
 import secrets
 import threading
+import time
 from typing import Any, Callable
 
 import numpy as np
@@ -32,6 +39,7 @@ from protocol.errors import ProtocolError
 from protocol.keys import (
     CLIENT_TOKEN_ALL,
     client_id_from_token,
+    client_token,
     op_from_rpc_key,
     rpc_queryable,
     sim_token,
@@ -39,9 +47,11 @@ from protocol.keys import (
     validate_id,
 )
 from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible
+from sim_server.budget import DEFAULT_MAX_MEMORY_BYTES, DEFAULT_MAX_REQUEST_WORK, Budget
 from sim_server.observations import OBSERVATIONS
 from sim_server.rewards import REWARDS
-from sim_server.session import Session, SessionTable
+from sim_server.scheduler import FairScheduler, Task
+from sim_server.session import DEFAULT_MAX_SESSIONS_PER_CLIENT, Session, SessionTable
 from sim_server.settings import MAX_SEED
 
 logger = logging.getLogger("covrl.sim")
@@ -50,6 +60,8 @@ SIMULATOR_NAME = "covrl-sim"
 DEFAULT_MAX_SESSIONS = 64
 DEFAULT_MAX_ENVS = 1024
 DEFAULT_MAX_REQUEST_BYTES = 4 * 1024 * 1024
+# How long a create waits for the client's liveliness token to arrive (it may trail the request).
+TOKEN_GRACE_SECONDS = 0.25
 
 
 def _package_version() -> str:
@@ -115,6 +127,9 @@ class SimServer:
     :param max_sessions: the most sessions open at once
     :param max_envs: the most environments in one session
     :param max_request_bytes: larger request payloads are refused with ``too_large``
+    :param max_sessions_per_client: the most sessions one client may hold
+    :param max_request_work: the work budget of one request (:mod:`sim_server.budget`)
+    :param max_memory_bytes: the memory budget of all sessions together, in bytes
     """
 
     def __init__(
@@ -125,14 +140,22 @@ class SimServer:
         max_sessions: int = DEFAULT_MAX_SESSIONS,
         max_envs: int = DEFAULT_MAX_ENVS,
         max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES,
+        max_sessions_per_client: int = DEFAULT_MAX_SESSIONS_PER_CLIENT,
+        max_request_work: int = DEFAULT_MAX_REQUEST_WORK,
+        max_memory_bytes: int = DEFAULT_MAX_MEMORY_BYTES,
     ) -> None:
         self.zsession = zsession
         self.sim_id = validate_id(sim_id, "simulator id")
         self.max_request_bytes = max_request_bytes
-        self.sessions = SessionTable(max_sessions=max_sessions, max_envs=max_envs)
+        self.sessions = SessionTable(
+            max_sessions=max_sessions, max_envs=max_envs, max_sessions_per_client=max_sessions_per_client,
+            budget=Budget(max_request_work=max_request_work, max_memory_bytes=max_memory_bytes),
+        )
         self.info = {"id": self.sim_id, "name": SIMULATOR_NAME, "version": _package_version()}
         self._handshaken: set[str] = set()
-        self._handshaken_lock = threading.Lock()
+        self._alive: set[str] = set()  # clients whose liveliness token is seen
+        self._handshaken_lock = threading.Condition()  # guards both sets; notified on a new token
+        self._scheduler: FairScheduler | None = None
         self._entities: list[Any] = []
         self._closed = False
         self._close_lock = threading.Lock()
@@ -152,10 +175,11 @@ class SimServer:
 
         The token comes last: a client that discovers the simulator can use it at once.
         """
-        self._entities.append(self.zsession.declare_queryable(rpc_queryable(self.sim_id), self._on_query))
+        self._scheduler = FairScheduler()
         self._entities.append(
-            self.zsession.liveliness().declare_subscriber(CLIENT_TOKEN_ALL, self._on_client_token)
+            self.zsession.liveliness().declare_subscriber(CLIENT_TOKEN_ALL, self._on_client_token, history=True)
         )
+        self._entities.append(self.zsession.declare_queryable(rpc_queryable(self.sim_id), self._on_query))
         self._entities.append(self.zsession.liveliness().declare_token(sim_token(self.sim_id)))
 
     def close(self) -> None:
@@ -173,27 +197,74 @@ class SimServer:
             except Exception:
                 logger.debug("undeclaring %r failed", entity, exc_info=True)
         self._entities.clear()
+        if self._scheduler is not None:
+            self._scheduler.close()
         for session in self.sessions.close_all():
             _log_end(session, "simulator shutting down")
 
     # ------------------------------------------------------------------ Zenoh callbacks
 
     def _on_query(self, query: zenoh.Query) -> None:
-        """Answer one query with exactly one reply or err reply, whatever happens."""
+        """Answer one query with exactly one reply or err reply, whatever happens.
+
+        The request is decoded here; a heavy one is then queued for the scheduler's worker
+        (which answers it), a light one answered at once.
+        """
         try:
             payload = query.payload
-            result = self.handle(op_from_rpc_key(query.key_expr), payload if payload is not None else b"")
-            self._send(query, ok=encode(result))
+            operation, request = self._decode(op_from_rpc_key(query.key_expr), payload if payload is not None else b"")
+            heavy_client = self._heavy_client(operation, request)
+            if heavy_client is not None:
+                assert self._scheduler is not None, "start() was not called"
+                self._scheduler.submit(heavy_client, Task(
+                    lambda: self._answer(query, operation, request),
+                    lambda exc: self._finish(query, error=exc.to_dict()),
+                ))
+                return
         except ProtocolError as exc:
-            self._send(query, error=exc.to_dict())
+            self._finish(query, error=exc.to_dict())
+            return
         except Exception as exc:
             logger.exception("internal error answering %s", query.key_expr)
-            self._send(query, error=_internal(exc))
+            self._finish(query, error=_internal(exc))
+            return
+        self._answer(query, operation, request)
+
+    def _answer(self, query: zenoh.Query, operation: Callable[[dict[str, Any]], dict[str, Any]],
+                request: dict[str, Any]) -> None:
+        """Run ``operation`` on ``request`` and send its reply or error; never raises."""
+        try:
+            self._finish(query, ok=encode(operation(request)))
+        except ProtocolError as exc:
+            self._finish(query, error=exc.to_dict())
+        except Exception as exc:
+            logger.exception("internal error answering %s", query.key_expr)
+            self._finish(query, error=_internal(exc))
+
+    def _finish(self, query: zenoh.Query, ok: bytes | None = None, error: dict[str, str] | None = None) -> None:
+        """Send the reply (see :meth:`_send`) and end the query; never raises."""
+        try:
+            self._send(query, ok=ok, error=error)
         finally:
             try:
                 query.drop()
             except Exception:
                 logger.debug("dropping a query failed", exc_info=True)
+
+    def _heavy_client(self, operation: Callable[[dict[str, Any]], dict[str, Any]], request: dict[str, Any]) -> str | None:
+        """The client to queue ``request`` under when it is heavy, None to answer it at once.
+
+        Every ``create`` is heavy (it builds a world); so are the requests on a heavy session.
+        """
+        if operation == self._create:
+            return _client_id(request, "create")
+        if operation in (self._reset, self._step, self._close):
+            client, session_id = request.get("client"), request.get("session")
+            if isinstance(client, str) and isinstance(session_id, str):
+                session = self.sessions.find(client, session_id)
+                if session is not None and session.cost.heavy:
+                    return client
+        return None
 
     def _send(self, query: zenoh.Query, ok: bytes | None = None, error: dict[str, str] | None = None) -> None:
         """Send the ok reply ``ok`` or the err reply ``error``; never raises."""
@@ -210,16 +281,20 @@ class SimServer:
             logger.exception("sending an err reply to %s failed", query.key_expr)
 
     def _on_client_token(self, sample: zenoh.Sample) -> None:
-        """Close every session of a client whose liveliness token disappeared."""
-        if sample.kind != zenoh.SampleKind.DELETE:
-            return
+        """Track the clients alive; close every session of a client whose token disappeared."""
         try:
             client = client_id_from_token(sample.key_expr)
         except ValueError:
             return
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self._handshaken_lock:
+                self._alive.add(client)
+                self._handshaken_lock.notify_all()
+            return
         try:
             with self._handshaken_lock:
                 self._handshaken.discard(client)
+                self._alive.discard(client)
             closed = self.sessions.close_client(client)
             if closed:
                 logger.info("client %s is gone: closing its %d session(s)", client, len(closed))
@@ -238,6 +313,14 @@ class SimServer:
         :return: the reply map (encoded by the caller)
         :raises ProtocolError: the error to send back
         """
+        operation, request = self._decode(op, payload)
+        return operation(request)
+
+    def _decode(self, op: str, payload: bytes | zenoh.ZBytes) -> tuple[Callable[[dict[str, Any]], dict[str, Any]], dict[str, Any]]:
+        """The operation ``op`` names and the decoded request (its size checked first).
+
+        :raises ProtocolError: ``unknown_op``, ``too_large`` or a decoding error
+        """
         operation = self._operations.get(op)
         if operation is None:
             raise ProtocolError(
@@ -253,7 +336,7 @@ class SimServer:
                 "or start the simulator with a larger --max-request-bytes",
             )
         data = payload if isinstance(payload, bytes) else payload.to_bytes()
-        return operation(decode_map(data, f"{op} request"))
+        return operation, decode_map(data, f"{op} request")
 
     def _hello(self, request: dict[str, Any]) -> dict[str, Any]:
         check_compatible(_field(request, "hello", "protocol", str), PROTOCOL_VERSION)
@@ -271,6 +354,9 @@ class SimServer:
                 "max_request_bytes": self.max_request_bytes,
                 "max_sessions": self.sessions.max_sessions,
                 "max_envs_per_session": self.sessions.max_envs,
+                "max_sessions_per_client": self.sessions.max_sessions_per_client,
+                "max_request_work": self.sessions.budget.max_request_work,
+                "max_memory_mb": self.sessions.budget.max_memory_bytes // (1024 * 1024),
             },
             "presets": {"observation": list(OBSERVATIONS), "reward": list(REWARDS)},
         }
@@ -288,6 +374,13 @@ class SimServer:
             raise ProtocolError(
                 "no_handshake",
                 f"client {client!r} has not completed a hello with this simulator; send hello first",
+            )
+        if not self._wait_alive(client, TOKEN_GRACE_SECONDS):
+            raise ProtocolError(
+                "no_handshake",
+                f"client {client!r} holds no liveliness token {client_token(client)}: declare it before "
+                "create (the simulator frees a client's sessions when its token disappears, so it opens "
+                "none for a client without one)",
             )
         session = self.sessions.create(client, settings)
         try:
@@ -363,6 +456,14 @@ class SimServer:
     def _is_handshaken(self, client: str) -> bool:
         with self._handshaken_lock:
             return client in self._handshaken
+
+    def _wait_alive(self, client: str, timeout: float) -> bool:
+        """Whether ``client``'s liveliness token is seen, waiting up to ``timeout`` seconds for it."""
+        deadline = time.monotonic() + timeout
+        with self._handshaken_lock:
+            return self._handshaken_lock.wait_for(
+                lambda: client in self._alive, timeout=max(deadline - time.monotonic(), 0.0)
+            )
 
     def _session(self, request: dict[str, Any], op: str) -> Session:
         """The session a reset/step request names, owned by the requesting client."""

@@ -3,7 +3,8 @@
 A :class:`Session` is one client's :class:`~sim_server.world.CoverageWorld` plus its
 bookkeeping (owner, counters, the lock that serialises its ``step`` and ``reset``).
 The :class:`SessionTable` creates, finds and closes sessions under one lock, enforces the
-simulator's limits, and remembers closed ids so that late requests get ``closed_session``.
+simulator's limits (sessions in all and per client, the work and memory budgets of
+:mod:`sim_server.budget`), and remembers closed ids so that late requests get ``closed_session``.
 This module knows nothing about Zenoh: the server attaches a stream publisher to each session.
 """
 
@@ -17,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from protocol.errors import ProtocolError
+from sim_server.budget import Budget, SessionCost, estimate
 from sim_server.settings import WorldSettings
 from sim_server.world import CoverageWorld
 
@@ -25,6 +27,8 @@ CLOSED_MEMORY_SECONDS = 3600.0
 
 # Window of the steps-per-second figure reported by ``status``.
 RATE_WINDOW_SECONDS = 10.0
+
+DEFAULT_MAX_SESSIONS_PER_CLIENT = 16
 
 
 @dataclass(eq=False)
@@ -35,6 +39,7 @@ class Session:
     :param client: the id of the client that created the session; only it may use the session
     :param world: the session's environments
     :param settings: the settings in force (validated)
+    :param cost: what the session was estimated to cost (its memory is reserved in the budget)
     :param created: creation time (unix seconds)
     """
 
@@ -42,6 +47,7 @@ class Session:
     client: str
     world: CoverageWorld
     settings: WorldSettings
+    cost: SessionCost
     created: float = field(default_factory=time.time)
     # Environment steps taken (num_envs per step request).
     steps: int = 0
@@ -105,19 +111,27 @@ class SessionTable:
     """All open sessions of a simulator, with its limits.
 
     Every method is thread-safe. Building a world happens outside the table lock (it can take
-    a while for many environments), with a reserved slot so that ``max_sessions`` still holds.
+    a while for many environments), with a reserved slot (and reserved memory) so that the
+    limits still hold.
 
     :param max_sessions: the most sessions open at once (``limit_reached`` beyond)
     :param max_envs: the most environments in one session (``invalid_settings`` beyond)
+    :param max_sessions_per_client: the most sessions one client may hold (``limit_reached`` beyond)
+    :param budget: the work and memory budgets (default: :class:`~sim_server.budget.Budget`'s)
     """
 
-    def __init__(self, max_sessions: int = 64, max_envs: int = 1024) -> None:
+    def __init__(self, max_sessions: int = 64, max_envs: int = 1024,
+                 max_sessions_per_client: int = DEFAULT_MAX_SESSIONS_PER_CLIENT,
+                 budget: Budget | None = None) -> None:
         self.max_sessions = max_sessions
         self.max_envs = max_envs
+        self.max_sessions_per_client = max_sessions_per_client
+        self.budget = budget if budget is not None else Budget()
         self.rate = RateMeter()
         self._lock = threading.Lock()
         self._sessions: dict[str, Session] = {}
         self._reserved = 0
+        self._reserved_by: dict[str, int] = {}  # client -> sessions being built
         # Closed session id -> (owner client, unix time it was closed).
         self._closed: dict[str, tuple[str, float]] = {}
 
@@ -132,9 +146,13 @@ class SessionTable:
         :param settings: the Settings map of the ``create`` request
         :return: the new session (not reset yet)
         :raises ProtocolError: ``invalid_settings`` for bad settings (including more than
-            ``max_envs`` environments), ``limit_reached`` when ``max_sessions`` sessions are open
+            ``max_envs`` environments, or a reset above the work budget), ``limit_reached`` when
+            ``max_sessions`` sessions are open, the client holds ``max_sessions_per_client``, or
+            the memory budget cannot hold the session
         """
         world_settings = WorldSettings.from_dict(settings, max_envs=self.max_envs)
+        cost = estimate(world_settings)
+        self.budget.check_work(cost)
         with self._lock:
             if len(self._sessions) + self._reserved >= self.max_sessions:
                 raise ProtocolError(
@@ -143,16 +161,38 @@ class SessionTable:
                     "close unused sessions, use another simulator, or start this one with a "
                     "larger --max-sessions",
                 )
+            held = sum(1 for s in self._sessions.values() if s.client == client) + self._reserved_by.get(client, 0)
+            if held >= self.max_sessions_per_client:
+                raise ProtocolError(
+                    "limit_reached",
+                    f"client {client!r} already holds its maximum of {self.max_sessions_per_client} sessions "
+                    "on this simulator (limits.max_sessions_per_client, --max-sessions-per-client); "
+                    "close some of them first",
+                )
+            self.budget.reserve(cost)
             self._reserved += 1
+            self._reserved_by[client] = self._reserved_by.get(client, 0) + 1
+        session = None
         try:
             world = CoverageWorld(world_settings)
-            session = Session(id=secrets.token_hex(16), client=client, world=world, settings=world_settings)
+            session = Session(id=secrets.token_hex(16), client=client, world=world, settings=world_settings, cost=cost)
         finally:
             with self._lock:
                 self._reserved -= 1
-        with self._lock:
-            self._sessions[session.id] = session
+                self._reserved_by[client] -= 1
+                if not self._reserved_by[client]:
+                    del self._reserved_by[client]
+                if session is None:
+                    self.budget.release(cost)
+                else:
+                    self._sessions[session.id] = session
         return session
+
+    def find(self, client: str, session_id: str) -> Session | None:
+        """The open session ``session_id`` of ``client``, or None (no error)."""
+        with self._lock:
+            session = self._sessions.get(session_id)
+        return session if session is not None and session.client == client else None
 
     def get(self, client: str, session_id: str) -> Session:
         """Find the open session ``session_id`` of ``client``.
@@ -233,15 +273,20 @@ class SessionTable:
         with self._lock:
             sessions = list(self._sessions.values())
         summaries = [s.summary() for s in sessions]
+        with self._lock:
+            reserved = self.budget.reserved_bytes
         load = {
             "sessions": len(sessions),
             "envs": sum(s.num_envs for s in sessions),
             "steps_per_second": self.rate.rate(),
+            "memory_mb": round(reserved / (1024 * 1024), 1),
         }
         return summaries, load
 
     def _remember_closed(self, session: Session) -> None:
-        # Called with the table lock held. Ids are stored in closing order: forget from the front.
+        # Called with the table lock held, the session just removed from the table: its memory
+        # goes back to the budget. Ids are stored in closing order: forget from the front.
+        self.budget.release(session.cost)
         now = time.time()
         self._closed[session.id] = (session.client, now)
         while now - next(iter(self._closed.values()))[1] > CLOSED_MEMORY_SECONDS:

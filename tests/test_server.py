@@ -353,13 +353,14 @@ def test_sessions_of_a_client_that_went_away_are_freed(client: RawClient, sim_se
     assert client.request("reset", session_request(client, mine)).ok
 
 
-def test_a_client_without_token_keeps_its_sessions_until_close(client: RawClient, sim_server: tuple[str, str]):
+def test_a_client_without_token_cannot_create(client: RawClient, sim_server: tuple[str, str]):
+    """Its sessions could never be freed (they are freed when the token disappears), so none is opened."""
     endpoint, sim_id = sim_server
     with RawClient(endpoint, sim_id, token=False) as tokenless:
-        session = tokenless.create()["session"]
-        assert tokenless.request("reset", session_request(tokenless, session)).ok
-        assert len(sessions_of(client, tokenless.client_id)) == 1
-        assert tokenless.request("close", session_request(tokenless, session)).ok
+        reply = tokenless.request("create", {"client": tokenless.client_id, "settings": {}})
+        assert_error(reply, "no_handshake", "liveliness token", f"covrl/alive/client/{tokenless.client_id}")
+        assert not sessions_of(client, tokenless.client_id)
+        assert_serving(client)
 
 
 # ---------------------------------------------------------------------- stream
