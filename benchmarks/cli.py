@@ -1,4 +1,4 @@
-"""``covrl bench [sim|channel|train|gym|all] [--json] [--out FILE] [--quick]``.
+"""``covrl bench [sim|channel|train|gym|update|all] [--json] [--out FILE] [--quick]``.
 
 Runs the suites in one process (starting the simulator and echo processes it needs), then
 prints the Markdown report (or, with ``--json``, the raw results) and, with ``--out``, writes
@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-SUITES = ("sim", "channel", "train", "gym")
+SUITES = ("sim", "channel", "train", "gym", "update")
 
 
 def _suite_runner(name: str) -> Callable[[bool], list[dict[str, Any]]]:
@@ -26,6 +26,8 @@ def _suite_runner(name: str) -> Callable[[bool], list[dict[str, Any]]]:
         from benchmarks.channel import run
     elif name == "gym":
         from benchmarks.gym_api import run
+    elif name == "update":
+        from benchmarks.update import run
     else:
         from benchmarks.training import run
     return run

@@ -145,6 +145,22 @@ def _gym(rows: list[dict[str, Any]]) -> list[str]:
     ]
 
 
+def _update(rows: list[dict[str, Any]]) -> list[str]:
+    body = [[r["variant"], str(r["minibatches"]), f"{r['ms_per_minibatch']:.2f}", _ratio(r["speedup"])] for r in rows]
+    return [
+        "## The PPO update, by optimizer",
+        "",
+        "One `PPO.train()` with the paper's Table 2 (batch 64, 10 epochs) on one filled rollout "
+        "buffer of 2048 steps (16 environments x 128), from the same parameters each time. "
+        "*for-loop*: SB3's default Adam; *foreach*: Adam's multi-tensor form; *fused*: Adam's "
+        "fused kernel, covrl's default (same parameters within float rounding, "
+        f"`tests/test_fused_adam.py`). Medians over {rows[0]['repeats']} repeats, in alternation.",
+        "",
+        *_table(["Adam", "minibatches", "ms per minibatch", "speed-up"], body),
+        "",
+    ]
+
+
 def render(results: dict[str, Any]) -> str:
     """The Markdown report of ``results`` (as built by :func:`benchmarks.cli.run_bench`).
 
@@ -161,7 +177,7 @@ def render(results: dict[str, Any]) -> str:
         lines += ["**Quick run**: short loops, smoke-test numbers only.", ""]
     lines += _machine(results) + _targets(results)
     suites = results["suites"]
-    for name, section in (("sim", _sim), ("channel", _channel), ("train", _train), ("gym", _gym)):
+    for name, section in (("sim", _sim), ("channel", _channel), ("train", _train), ("gym", _gym), ("update", _update)):
         if suites.get(name):
             lines += section(suites[name])
     if PROFILE_NOTES.exists():

@@ -137,13 +137,13 @@ class Condition:
 
 CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("table1", "Table 1 as printed, 1 environment"),
-    Condition("edge_rays", "rays past the grid edge read 1 (a walled grid)", wrapper=EdgeRays, edge_rays=True),
+    Condition("normalize_advantage", "advantages normalised per update", overrides={"normalize_advantage": True}),
     Condition("no_timeout_bootstrap", "SB3 < 1.4: no value bootstrap at the 500-step cap", wrapper=NoTimeoutBootstrap),
+    Condition("n_envs_16", "16 environments (80 samples per update)", n_envs=16),
+    Condition("edge_rays", "rays past the grid edge read 1 (a walled grid)", wrapper=EdgeRays, edge_rays=True),
     Condition("window_at_reset", "the start cell's 3x3 window is covered at reset", env={"initial_coverage": "window"}),
     Condition("n_envs_16_n_steps_32", "16 environments, n_steps 32", n_envs=16, overrides={"n_steps": 32}),
-    Condition("n_envs_16", "16 environments (80 samples per update)", n_envs=16),
     Condition("ent_coef_0.01", "ent_coef 0.01 instead of 0.001", overrides={"ent_coef": 0.01}),
-    Condition("normalize_advantage", "advantages normalised per update", overrides={"normalize_advantage": True}),
     Condition("gae_0.95", "gae_lambda 0.95 instead of 1.0", overrides={"gae_lambda": 0.95}),
     Condition("n_steps_32", "n_steps 32 instead of 5", overrides={"n_steps": 32}),
     Condition("lr_1e-4", "learning_rate 1e-4 instead of 7e-4", overrides={"learning_rate": 1e-4}),
@@ -200,6 +200,9 @@ def evaluate_model(model: A2C, condition: Condition, deterministic: bool) -> dic
 def run_one(condition: Condition, seed: int, steps: int, save_dir: Path | None) -> dict[str, Any]:
     """Train one A2C of ``condition`` with ``seed`` for ``steps`` steps; evaluate it."""
     torch.set_num_threads(1)
+    # Checking every distribution's arguments costs ~10% of a 1-environment A2C step; the
+    # policy's logits are finite by construction, so the checks change nothing else.
+    torch.distributions.Distribution.set_default_validate_args(False)
     params = default_hyperparams("a2c")
     params.update(condition.overrides)
     env_kwargs = env_settings(obstacles=0, seed=seed, observation="paper", **condition.env)
@@ -286,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     done = {(r["condition"], r["seed"], r["steps"]) for r in read_rows(args.out)} if args.skip_done else set()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    for name in args.condition or list(CONDITIONS):
-        for seed in args.seeds:
+    # Every condition's first seed before any second one: a broad look early, then the repeats.
+    for seed in args.seeds:
+        for name in args.condition or list(CONDITIONS):
             if (name, seed, args.steps) in done:
                 continue
             row = run_one(CONDITIONS[name], seed, args.steps, args.save_dir)

@@ -1,0 +1,81 @@
+"""Suite ``update``: the cost of one PPO gradient update with the paper's settings, by optimizer.
+
+With Table 2 (``n_steps`` 2048, ``batch_size`` 64, 10 epochs, 64-64 networks) the update, not
+the simulator, bounds training: 320 minibatch steps per rollout of 2048 environment steps, each
+a few dozen tiny torch operations. This suite fills one rollout buffer (16 environments x 128
+steps, in this process) and times ``PPO.train()`` on it, per minibatch, with:
+
+- ``for-loop``: SB3's default ``torch.optim.Adam`` (one small kernel per operation per tensor);
+- ``foreach``: Adam's multi-tensor implementation;
+- ``fused``: Adam's fused kernel (covrl's default, :func:`trainer.hyperparams.model_kwargs`).
+
+The three give the same parameters within float rounding (``tests/test_fused_adam.py``).
+Each variant is timed on the same buffer from the same initial parameters, in alternation.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+from typing import Any
+
+import torch
+
+from benchmarks.timing import median
+from sim_server.in_process import InProcessClient
+from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
+from trainer.vec_env import RemoteVecEnv
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "for-loop": {"fused": False, "foreach": False},
+    "foreach": {"fused": False, "foreach": True},
+    "fused": {"fused": True},
+}
+
+
+def _time_update(model: Any, start: dict[str, Any], optimizer_kwargs: dict[str, Any]) -> float:
+    """Seconds of one ``model.train()`` on the filled buffer, from parameters ``start``."""
+    model.policy.load_state_dict(start)
+    model.policy.optimizer = torch.optim.Adam(model.policy.parameters(), lr=model.learning_rate, **optimizer_kwargs)
+    began = time.perf_counter()
+    model.train()
+    return time.perf_counter() - began
+
+
+def run(quick: bool = False) -> list[dict[str, Any]]:
+    """Run the ``update`` suite.
+
+    :param quick: one epoch, one repeat (a smoke run, not for the report)
+    :return: one row per variant: ``{"variant", "minibatches", "ms_per_minibatch", "speedup"}``
+        (median over repeats; ``speedup`` against ``for-loop``)
+    """
+    if "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(1)  # as covrl train does
+    overrides = ["n_steps=128"] + (["n_epochs=1"] if quick else [])
+    params = resolve_hyperparams("ppo", overrides=overrides)
+    env = RemoteVecEnv(16, client=InProcessClient(), obstacles=5, seed=0)
+    try:
+        model = algorithm_class("ppo")("MlpPolicy", env, seed=0, device="cpu", verbose=0, **model_kwargs(params))
+        model.learn(total_timesteps=16 * 128)  # fills the rollout buffer (and updates once)
+    finally:
+        env.close()
+    start = copy.deepcopy(model.policy.state_dict())
+    minibatches = params["n_epochs"] * (16 * 128 // params["batch_size"])
+    repeats = 1 if quick else 5
+    seconds: dict[str, list[float]] = {name: [] for name in VARIANTS}
+    _time_update(model, start, VARIANTS["for-loop"])  # warm-up
+    for _ in range(repeats):
+        for name, optimizer_kwargs in VARIANTS.items():
+            seconds[name].append(_time_update(model, start, optimizer_kwargs))
+    base = median(seconds["for-loop"])
+    return [
+        {
+            "variant": name,
+            "minibatches": minibatches,
+            "repeats": repeats,
+            "ms_per_minibatch": 1000 * median(times) / minibatches,
+            "speedup": base / median(times),
+        }
+        for name, times in seconds.items()
+    ]
