@@ -1,10 +1,11 @@
 """``covrl results``: RESULTS.md, regenerated from the shipped models and the scenario sets.
 
-For each of the repository's scenario sets (the paper's three experiments) it evaluates every
+For each of the repository's scenario sets (the paper's three evaluations) it evaluates every
 model under ``models/`` (sampling actions, and taking the most likely one), the random agent and
-the classical ``rollout`` planner through a local simulator process, and writes one Markdown table
-per set beside the paper's own numbers, with a GIF of a typical episode of the best model and the
-training curves shipped with each model (``models/<name>.curves.png``).
+the classical ``rollout`` planner through a local simulator process. RESULTS.md then gives the
+paper's Tables 3 to 7 row by row, each beside covrl's model of the same algorithm, setting and
+step count, with the training time it took here and the training curves beside Tables 3 and 5;
+then the full table of every model and planner per set, with a GIF of a typical episode.
 """
 
 from __future__ import annotations
@@ -19,94 +20,209 @@ from pathlib import Path
 from covrl.files import write_atomic
 from evaluation.agents import make_agent
 from evaluation.evaluate_cmd import load_model_agent, run_agents
-from evaluation.metrics import episode_metrics, summarize
+from evaluation.metrics import Summary, episode_metrics, summarize
+from evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
 from evaluation.report import format_markdown
 from sim_server.layouts import read_scenarios
+from trainer.checkpoints import read_settings
 
 
 @dataclass(frozen=True)
-class ScenarioSet:
-    """One of the paper's evaluation settings and the repository file that holds its layouts."""
+class ModelInfo:
+    """A shipped model: its name, what it was trained as, and what its checkpoint recorded."""
 
-    file: str
-    title: str
-    paper: tuple[tuple[str, str], ...]  # (row label, "success / mean steps / coverage / redundancy / best")
+    name: str
+    path: Path
+    algo: str
+    obstacles: object
+    observation: str
+    steps: int
+    training: dict | None
+    train_seconds: float | None
+
+    @classmethod
+    def read(cls, path: Path) -> "ModelInfo":
+        """The model at ``path``, from the settings its checkpoint carries."""
+        settings = read_settings(path)
+        env = settings.get("env", {})
+        return cls(
+            name=path.stem,
+            path=path,
+            algo=str(settings.get("algo")),
+            obstacles=env.get("obstacles"),
+            observation=str(env.get("observation", "paper")),
+            steps=int(settings.get("num_timesteps", 0)),
+            training=settings.get("training"),
+            train_seconds=settings.get("train_seconds"),
+        )
 
 
-# The paper's final rows (its Tables 4, 6 and 7).
-SETS = (
-    ScenarioSet(
-        "open-100.jsonl",
-        "Exp 1: open 9 x 9 grid, 100 layouts",
-        (("random actions", "57 / 407.99 / 82.48 / 1119.25 / 155"), ("A2C 500k", "99 / 157.84 / 98.77 / 284.97 / 40"),
-         ("PPO 500k", "100 / 62.84 / 100 / 46.13 / 28")),
-    ),
-    ScenarioSet(
-        "obstacles5-100.jsonl",
-        "Exp 2: 5 obstacles, 100 layouts",
-        (("random actions", "0 / 500 / - / - / -"), ("A2C 40M", "97 / 162.55 / 99.37 / 113.88 / 48"),
-         ("PPO 40M", "99 / 104.78 / 99.99 / 37.86 / 39")),
-    ),
-    ScenarioSet(
-        "obstacles10-500.jsonl",
-        "Exp 2b: 10 obstacles, 500 layouts",
-        (("PPO 40M", "91.6 / 234.63 / 98.85 / 169.68 / 49"),),
-    ),
-)  # fmt: skip
 
 
 def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Path, num_envs: int = 64) -> Path:
     """Evaluate everything and write ``out`` (Markdown) and the episode GIFs under ``figures``.
 
+    The document has two parts: the paper's Tables 3 to 7, each row beside covrl's model of the
+    same algorithm, setting and step count (:mod:`evaluation.paper`), with training curves beside
+    the training tables; then every model and the classical planners on each scenario set.
+
     :return: the path written.
     """
     from evaluation.render import render_episode
 
-    models = sorted(models_dir.glob("*.zip"))
+    models = [ModelInfo.read(path) for path in sorted(models_dir.glob("*.zip"))]
     started = time.time()
-    sections = []
-    for scenario_set in SETS:
-        scenarios = read_scenarios(scenarios_dir / scenario_set.file)
+    summaries: dict[str, dict[str, Summary]] = {}  # set file -> agent label -> summary
+    full_sections = []
+    for table, (file, title) in TABLE_SETS.items():
+        scenarios = read_scenarios(scenarios_dir / file)
         agents = [make_agent("random"), make_agent("rollout")]
-        for path in models:
-            agents.append(load_model_agent(path, deterministic=False, name=f"{path.stem} (sampled)"))
-            agents.append(load_model_agent(path, deterministic=True, name=f"{path.stem} (most likely action)"))
+        for model in models:
+            agents.append(load_model_agent(model.path, deterministic=False, name=f"{model.name} (sampled)"))
+            agents.append(load_model_agent(model.path, deterministic=True, name=f"{model.name} (most likely action)"))
         evaluations = run_agents(agents, scenarios, num_envs=num_envs)
-        summaries, best = [], None
+        by_agent, best = {}, None
         for evaluation in evaluations:
             metrics = [episode_metrics(e, scenarios[e.scenario]) for e in evaluation.episodes]
-            summary = summarize(evaluation.agent, metrics)
-            summaries.append(summary)
+            by_agent[evaluation.agent] = summarize(evaluation.agent, metrics)
             if evaluation.agent not in ("random", "rollout"):
-                key = (summary.success, -summary.mean_steps)
+                key = (by_agent[evaluation.agent].success, -by_agent[evaluation.agent].mean_steps)
                 if best is None or key > best[0]:
                     best = (key, evaluation)
-        lines = [f"## {scenario_set.title} (`scenarios/{scenario_set.file}`)", "", format_markdown(summaries), ""]
-        lines += ["The paper's rows (success % / mean steps / coverage % / redundancy % / best):", ""]
-        lines += [f"- {label}: {numbers}" for label, numbers in scenario_set.paper] + [""]
+        summaries[file] = by_agent
+        lines = [f"### {title.split(': ', 1)[1]} (`scenarios/{file}`)", "", format_markdown(list(by_agent.values())), ""]
         if best is not None:
             successes = sorted((e for e in best[1].episodes if e.success), key=lambda e: e.steps)
             if successes:
                 typical = successes[len(successes) // 2]  # the median successful episode
-                gif = figures / f"{Path(scenario_set.file).stem}.gif"
+                gif = figures / f"{Path(file).stem}.gif"
                 render_episode(typical, scenarios[typical.scenario], gif)
                 lines += [f"A typical episode of {best[1].agent} (median length of its successes, {typical.steps} steps):", ""]
-                lines += [f"![{scenario_set.title}]({_link(gif, out)})", ""]
-        sections.append("\n".join(lines))
-        print(f"{scenario_set.file}: {len(scenarios)} layouts x {len(agents)} agents done", file=sys.stderr)
+                lines += [f"![{title}]({_link(gif, out)})", ""]
+        full_sections.append("\n".join(lines))
+        print(f"{file}: {len(scenarios)} layouts x {len(agents)} agents done", file=sys.stderr)
 
-    curves = [p for p in (path.with_suffix(".curves.png") for path in models) if p.exists()]
     header = [
         "# Results",
         "",
         "Generated by `covrl results` from the models in `models/` (see `models/README.md` for how each was",
-        "trained) and the scenario sets in `scenarios/`; every row is one episode per layout through a",
-        f"simulator process, episode cap 500. Evaluation took {time.time() - started:.0f} s.",
-        "Columns: see the README's Evaluation section.",
+        "trained) and the scenario sets in `scenarios/`; every evaluation row is one episode per layout",
+        f"through a simulator process, episode cap 500, sampled actions unless a row says otherwise",
+        f"(`covrl eval --seed 0`). Evaluation took {time.time() - started:.0f} s. Columns: see the README's",
+        "Evaluation section.",
+        "",
+        "## The paper's experiments, row by row",
+        "",
+        "Each of the paper's rows beside covrl's model of the same algorithm, setting and step count",
+        "(the paper's observation, reward and hyperparameters; `models/paper-*.zip`). *trained in*: the",
+        "wall time of that model's training here (2 CPU cores, the simulator a separate process).",
         "",
     ]
-    footer = ["## Training curves", ""] + [f"![{p.stem}]({_link(p, out)})" for p in curves] if curves else []
-    return write_atomic(out, "\n".join(header + sections + footer) + "\n")
+    paper_sections = []
+    for table in (3, 4, 5, 6, 7):
+        if table in TRAINING_TITLES:
+            paper_sections.append(_training_table(table, models, out))
+        else:
+            paper_sections.append(_evaluation_table(table, models, summaries[TABLE_SETS[table][0]]))
+    body = header + paper_sections + ["## Every model and the classical planners on each set", ""] + full_sections
+    return write_atomic(out, "\n".join(body) + "\n")
+
+
+def _paper_models(models: list[ModelInfo], algo: str, obstacles: int) -> list[ModelInfo]:
+    """The models trained like the paper in one setting: ``paper-<algo>-...`` on the paper observation."""
+    return sorted(
+        (m for m in models if m.name.startswith(f"paper-{algo}-") and m.algo == algo
+         and m.observation == "paper" and m.obstacles == obstacles),
+        key=lambda m: (m.steps, m.name),
+    )  # fmt: skip
+
+
+def _matched(rows: tuple[PaperRow, ...], table: int, models: list[ModelInfo]) -> list[tuple[PaperRow | None, ModelInfo | None]]:
+    """The table's paper rows, each with its covrl model (or None), then covrl's other paper-like models."""
+    by_name = {m.name: m for m in models}
+    pairs: list[tuple[PaperRow | None, ModelInfo | None]] = []
+    used: set[str] = set()
+    for row in (r for r in rows if r.table == table):
+        name = row_model(row)
+        model = by_name.get(name) if name else None
+        pairs.append((row, model))
+        if model is not None:
+            used.add(model.name)
+        # covrl's models of the same algorithm and setting with no paper row of their own (a
+        # run on its way to the next milestone, a documented variant) follow the row before them.
+        if row.algo is not None and not any(r.table == table and r.algo == row.algo and (r.steps or 0) > (row.steps or 0) for r in rows):
+            trained = row.obstacles if row.trained_obstacles is None else row.trained_obstacles
+            for extra in _paper_models(models, row.algo, trained):
+                if extra.name not in used:
+                    pairs.append((None, extra))
+                    used.add(extra.name)
+    return pairs
+
+
+def _trained_in(model: ModelInfo | None) -> str:
+    if model is None:
+        return "-"
+    if model.train_seconds is None:
+        return "not recorded"
+    return f"{model.train_seconds / 60:.1f} min"
+
+
+def _model_label(row: PaperRow | None, model: ModelInfo | None) -> str:
+    if row is not None:
+        return row.label
+    assert model is not None
+    return f"covrl only: `{model.name}` ({_steps(model.steps)} steps; the paper has no row)"
+
+
+def _steps(steps: int) -> str:
+    return f"{steps / 1e6:.2f}M" if steps >= 1_000_000 else f"{steps / 1e3:.0f}k"
+
+
+def _training_table(table: int, models: list[ModelInfo], out: Path) -> str:
+    lines = [f"### {TRAINING_TITLES[table]}", "",
+             "Mean reward and mean episode length of the last 100 training episodes when the model was saved.", "",
+             "| row | paper: mean reward / length | covrl: mean reward / length | covrl model | trained in |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    curves = []
+    for row, model in _matched(TRAINING_ROWS, table, models):
+        paper = f"{row.numbers[0]:.2f} / {row.numbers[1]:.2f}" if row is not None else "-"
+        if model is None:
+            ours, name = "not trained yet", "-"
+        else:
+            name = f"`{model.name}`"
+            ours = ("not recorded" if not model.training
+                    else f"{model.training['ep_rew_mean']:.2f} / {model.training['ep_len_mean']:.2f}")  # fmt: skip
+            curve = model.path.with_suffix(".curves.png")
+            if curve.exists():
+                curves.append(f"![{model.name}]({_link(curve, out)})")
+        lines.append(f"| {_model_label(row, model)} | {paper} | {ours} | {name} | {_trained_in(model)} |")
+    lines.append("")
+    if curves:
+        lines += ["Training curves (mean reward and mean episode length against steps, as in the paper's figures):", ""]
+        lines += [*curves, ""]
+    return "\n".join(lines)
+
+
+def _evaluation_table(table: int, models: list[ModelInfo], by_agent: dict[str, Summary]) -> str:
+    file, title = TABLE_SETS[table]
+    lines = [f"### {title} (`scenarios/{file}`)", "",
+             "success % / mean steps / coverage % / redundancy % / best episode", "",
+             "| row | paper | covrl | covrl model | trained in |", "|---|---|---|---|---|"]  # fmt: skip
+    for row, model in _matched(EVALUATION_ROWS, table, models):
+        paper = " / ".join("-" if v is None else f"{v:g}" for v in row.numbers) if row is not None else "-"
+        if row is not None and row.algo is None:
+            summary, name = by_agent.get("random"), "`random` agent"
+        elif model is None:
+            summary, name = None, "-"
+        else:
+            summary, name = by_agent.get(f"{model.name} (sampled)"), f"`{model.name}`"
+        ours = "not trained yet" if summary is None else (
+            f"{summary.success:g} / {summary.mean_steps:.2f} / {summary.coverage:.2f} / {summary.redundancy:.2f} / "
+            f"{'-' if summary.best is None else summary.best}"
+        )
+        lines.append(f"| {_model_label(row, model)} | {paper} | {ours} | {name} | {_trained_in(model)} |")
+    lines.append("")
+    return "\n".join(lines)
 
 
 def _link(path: Path, document: Path) -> str:

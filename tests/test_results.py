@@ -1,12 +1,13 @@
-"""``covrl results`` writes RESULTS.md with one table per scenario set, beside the paper's rows."""
+"""``covrl results`` writes RESULTS.md: the paper's Tables 3-7 row by row beside covrl's models, then one table per set."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 
 from sim_server.layouts import read_scenarios, write_scenarios
-from evaluation.results import SETS
+from evaluation.paper import TABLE_SETS, TRAINING_TITLES
 
 from conftest import REPO_ROOT
 
@@ -14,18 +15,29 @@ from conftest import REPO_ROOT
 def test_results_tables_for_every_set(tmp_path):
     scenarios = tmp_path / "scenarios"
     scenarios.mkdir()
-    for scenario_set in SETS:  # the first three layouts of each repository set
-        write_scenarios(scenarios / scenario_set.file, read_scenarios(REPO_ROOT / "scenarios" / scenario_set.file)[:3])
-    (tmp_path / "models").mkdir()
+    for file, _ in TABLE_SETS.values():  # the first three layouts of each repository set
+        write_scenarios(scenarios / file, read_scenarios(REPO_ROOT / "scenarios" / file)[:3])
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(REPO_ROOT / "models" / "paper-ppo-500k.zip", models / "paper-ppo-500k.zip")
     out = tmp_path / "RESULTS.md"
     done = subprocess.run(
-        [sys.executable, "-m", "covrl", "results", "--models", str(tmp_path / "models"), "--scenarios", str(scenarios),
+        [sys.executable, "-m", "covrl", "results", "--models", str(models), "--scenarios", str(scenarios),
          "--out", str(out), "--figures", str(tmp_path / "figures")],
-        capture_output=True, text=True, timeout=180, cwd=REPO_ROOT,
+        capture_output=True, text=True, timeout=240, cwd=REPO_ROOT,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     text = out.read_text()
-    for scenario_set in SETS:
-        assert f"## {scenario_set.title}" in text
+    for table, (file, title) in TABLE_SETS.items():
+        assert f"### {title} (`scenarios/{file}`)" in text
+    for title in TRAINING_TITLES.values():
+        assert f"### {title}" in text
     assert text.count("| rollout | 3 | 100.0 |") == 3  # the planner covers every layout
-    assert "PPO 40M: 99 / 104.78" in text
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines() if line.startswith("| ")}
+    # The shipped Exp 1 PPO answers the paper's row of the same algorithm and step count ...
+    ppo = [line for line in text.splitlines() if line.startswith("| PPO 500k | 100 / 62.84 / 100 / 46.13 / 28 |")]
+    assert len(ppo) == 1 and "`paper-ppo-500k`" in ppo[0] and "not trained yet" not in ppo[0]
+    # ... rows without a covrl model say so, and the random baseline is the random agent.
+    assert "not trained yet" in rows["PPO 10M"]
+    assert "`random` agent" in rows["random actions"]
+    assert "| PPO 40M | 91.6 / 234.63 / 98.85 / 169.68 / 49 | not trained yet |" in text
