@@ -13,6 +13,15 @@ Usage::
 Every request is one Zenoh query on ``covrl/sim/{sim}/rpc/{op}``; the first reply is the
 answer (PROTOCOL.md sections 1 and 4). The client watches the simulator's liveliness token and,
 once it disappears, every request raises :class:`~protocol.errors.SimulatorLost`.
+
+Replies are authenticated by their sender: Zenoh tells which Zenoh session replied (the reply's
+replier id). ``hello`` is sent to every queryable on the key and waits for all of them: if two
+Zenoh sessions answer as the simulator (an impostor, or two simulators with one id) the client
+refuses both. Otherwise it pins the one that answered and, from then on, takes replies only
+from it: a forged reply from anyone else is dropped (and counted in ``refused_replies``).
+Queries go to every matching queryable, so a rogue one declared "complete" cannot capture them.
+What this does not stop, without Zenoh access control, is a rogue queryable *reading* the
+requests (session ids included): docs/deployment.md section 8 says what each set-up protects.
 """
 
 from __future__ import annotations
@@ -111,6 +120,8 @@ class SimClient:
         self._seen: list[str] = []  # simulator ids whose token is alive, in order of arrival
         self._seen_changed = threading.Condition()
         self._queriers: dict[str, zenoh.Querier] = {}
+        self._sim_zid: str | None = None  # the Zenoh session that answered hello
+        self.refused_replies = 0
         self._sessions: dict[str, RemoteSession] = {}
         self._token = self._watcher = None
 
@@ -181,8 +192,28 @@ class SimClient:
             "client": self.client_id,
             "capabilities": list(CAPABILITIES),
         }
+        replies = self._send("hello", encode(request), None)
+        answers = []
+        while (answer := _next_reply(replies)) is not None:  # every replier, until the query ends
+            answers.append(answer)
+        ok_by_replier: dict[str | None, zenoh.Reply] = {}
+        for answer in answers:
+            if answer.ok is not None:
+                ok_by_replier.setdefault(_replier(answer), answer)
+        if len(ok_by_replier) > 1:
+            raise SimulatorUnreachable(
+                f"{len(ok_by_replier)} Zenoh sessions answered hello as simulator {self.sim_id!r} "
+                f"(Zenoh ids {', '.join(sorted(str(z) for z in ok_by_replier))}): an impostor, or two "
+                "simulators started with the same id. Refusing to use either: give each simulator its "
+                "own --id, and use Zenoh access control so that only simulators may declare queryables "
+                "(docs/deployment.md, TLS and authentication)"
+            )
+        if ok_by_replier:
+            (self._sim_zid, chosen), = ok_by_replier.items()
+        else:
+            chosen = answers[0] if answers else None
         try:
-            reply = self.request("hello", request)
+            reply = self._interpret("hello", chosen, None)
         except RequestTimeout as exc:
             raise SimulatorUnreachable(
                 f"simulator {self.sim_id!r} is announced but did not answer hello: {exc.message}"
@@ -213,6 +244,8 @@ class SimClient:
                 timeout=self.timeout,
                 # Deliver the (single) reply at once instead of at the end of the query.
                 consolidation=zenoh.ConsolidationMode.NONE,
+                # Every matching queryable, not just a "complete" one that may be a rogue's.
+                target=zenoh.QueryTarget.ALL,
             )
             self._queriers[op] = querier
         return querier
@@ -237,20 +270,40 @@ class SimClient:
             raise self._lost_error()
         if self._closed:
             raise ProtocolError("bad_request", "this SimClient is closed; open a new one")
-        data = encode(payload)
+        replies = self._send(op, encode(payload), timeout)
+        while (reply := _next_reply(replies)) is not None and not self._from_simulator(reply, op):
+            pass
+        return self._interpret(op, reply, timeout)
+
+    def _send(self, op: str, data: bytes, timeout: float | None) -> Any:
+        """Send the query of ``op``; return Zenoh's handler of its replies."""
         if timeout is None:
-            replies = self._querier(op).get(payload=data)
-        else:
-            replies = self._zenoh.get(
-                keys.rpc_key(self.sim_id, op),
-                payload=data,
-                timeout=timeout,
-                consolidation=zenoh.ConsolidationMode.NONE,
-            )
-        try:
-            reply = replies.recv()
-        except zenoh.ZError:  # the query ended without any reply
-            reply = None
+            return self._querier(op).get(payload=data)
+        return self._zenoh.get(
+            keys.rpc_key(self.sim_id, op),
+            payload=data,
+            timeout=timeout,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            target=zenoh.QueryTarget.ALL,
+        )
+
+    def _from_simulator(self, reply: zenoh.Reply, op: str) -> bool:
+        """Whether ``reply`` comes from the simulator that answered hello (else it is dropped).
+
+        Zenoh's own err replies (a timeout) carry no replier id and are kept.
+        """
+        replier = _replier(reply)
+        if self._sim_zid is None or replier == self._sim_zid or (replier is None and reply.ok is None):
+            return True
+        self.refused_replies += 1
+        logger.warning(
+            "dropped a reply to %r from Zenoh session %s, not simulator %r (Zenoh session %s): a forged reply",
+            op, replier, self.sim_id, self._sim_zid,
+        )
+        return False
+
+    def _interpret(self, op: str, reply: zenoh.Reply | None, timeout: float | None) -> dict:
+        """The decoded reply map of ``reply`` (None: the query ended without one), or the error."""
         if reply is not None:
             sample = reply.ok
             if sample is not None:
@@ -346,6 +399,20 @@ class SimClient:
     def __repr__(self) -> str:
         state = "lost" if self.lost else ("closed" if self._closed else "open")
         return f"SimClient(sim_id={self.sim_id!r}, client_id={self.client_id!r}, {state})"
+
+
+def _next_reply(replies: Any) -> zenoh.Reply | None:
+    """The next reply of a query, or None once the query has ended."""
+    try:
+        return replies.recv()
+    except zenoh.ZError:
+        return None
+
+
+def _replier(reply: zenoh.Reply) -> str | None:
+    """The Zenoh id of the session that sent ``reply`` (None for Zenoh's own replies)."""
+    replier = reply.replier_id
+    return None if replier is None else str(replier.zid)
 
 
 class RemoteSession:

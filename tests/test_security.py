@@ -9,14 +9,20 @@
   stream id) reveals a usable one.
 - Bounded sizes: ``--max-request-bytes`` and ``--max-sessions`` give ``too_large`` and
   ``limit_reached``, and the simulator keeps serving.
+- No hijack by a rogue queryable (issue 12): behind the secure router (access control), a peer
+  with the trainer's credentials cannot receive other clients' requests, answer in the
+  simulator's place, or announce a simulator; without access control, a client still refuses
+  forged replies (it takes replies only from the Zenoh session that answered its hello) and an
+  impostor answering hello.
 """
 
 from __future__ import annotations
 
 import re
 import secrets
+import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import pytest
@@ -32,8 +38,14 @@ from deploy_helpers import (  # noqa: F401  (fixtures)
     wait_until,
     zenoh_config_file,
 )
-from protocol.client import SimClient
+from protocol.client import SimClient, discover_simulators
+from protocol.codec import encode
 from protocol.errors import ProtocolError, SimulatorUnreachable
+from protocol.keys import rpc_queryable, sim_token
+from protocol.transport import open_zenoh
+
+# How long a rogue's declarations are given to spread through Zenoh before they are judged.
+DECLARATION_SPREAD = 1.0
 
 # Long enough for an authorised client to find the simulator (well under a second here),
 # and the time a refused client spends trying before it gives up.
@@ -158,6 +170,18 @@ def test_simulator_listening_with_tls_and_users(covrl_process, tls_material: Pat
         session = client.create()
         session.reset()
         session.step(zero_actions(session))
+
+    # A peer with the trainer's credentials cannot capture requests here either (access control).
+    for complete in (False, True):
+        rogue = Rogue(open_zenoh(config_file=str(client_config(tmp_path, tls_material, endpoint, "mallory"))), sim_id, complete)
+        try:
+            time.sleep(DECLARATION_SPREAD)
+            with SimClient(None, sim_id=sim_id, zenoh_config=str(config), discover_timeout=DISCOVER) as victim:
+                use_a_session(victim)
+                assert discover_simulators(victim._zenoh) == [sim_id]
+            assert rogue.received == []
+        finally:
+            rogue.close()
 
     for how, overrides in REFUSED_CLIENTS.items():
         refused = client_config(tmp_path, tls_material, endpoint, how.replace(" ", "-"), **overrides)
@@ -308,3 +332,103 @@ def test_session_limit_gives_limit_reached_and_frees_up(small_sim):
     with SimClient(endpoint, sim_id=sim_id) as carol:
         wait_until(lambda: carol.status()["load"]["sessions"] == 0, "the sessions of departed clients to be freed")
         carol.create(num_envs=8).reset()
+
+
+# ---------------------------------------------------------------------- rogue queryables (issue 12)
+
+
+class Rogue:
+    """A Zenoh session posing as simulator ``sim_id``: a queryable on its request keys that
+    records what it receives and answers with a forged create reply, and a fake simulator token.
+
+    :param zsession: the rogue's own Zenoh session (closed by :meth:`close`)
+    :param complete: declare the queryable "complete" (it would then capture best-matching queries)
+    """
+
+    FORGED = {"session": "f" * 32, "stream": "0" * 16, "num_envs": 1, "observation_space": {}, "action_space": {}}
+
+    def __init__(self, zsession: Any, sim_id: str, complete: bool) -> None:
+        self.zsession = zsession
+        self.received: list[str] = []
+        self.fake_sim = unique_id("fake-sim")
+        self.queryable = zsession.declare_queryable(rpc_queryable(sim_id), self._on_query, complete=complete)
+        self.token = zsession.liveliness().declare_token(sim_token(self.fake_sim))
+
+    def _on_query(self, query: Any) -> None:
+        self.received.append(str(query.key_expr))
+        try:
+            query.reply(query.key_expr, encode(self.FORGED))
+        finally:
+            query.drop()
+
+    def close(self) -> None:
+        self.zsession.close()
+
+
+def use_a_session(client: SimClient) -> None:
+    """Create, reset, step and close a session, checking every reply is the simulator's own."""
+    session = client.create(num_envs=2, seed=5)
+    assert session.id != Rogue.FORGED["session"]
+    assert session.reset(seed=5)["obs"].shape == (2, 11)
+    assert session.step(zero_actions(session))["reward"].shape == (2,)
+    session.close()
+
+
+@pytest.mark.parametrize("complete", [False, True], ids=["queryable", "complete-queryable"])
+def test_a_trainer_cannot_hijack_sessions_through_the_secure_router(secure_router, tls_material: Path, complete: bool):
+    """Zero hijacks: with the trainer's own credentials, a rogue receives no request, its forged
+    replies reach nobody, and its fake simulator token is not seen."""
+    endpoint, sim_id, tmp = secure_router
+    victim_config = client_config(tmp, tls_material, endpoint, "victim")
+    rogue = Rogue(open_zenoh(config_file=str(client_config(tmp, tls_material, endpoint, "mallory"))), sim_id, complete)
+    try:
+        time.sleep(DECLARATION_SPREAD)
+        # A client that starts now handshakes with the simulator alone (no impostor answers hello).
+        with SimClient(None, sim_id=sim_id, zenoh_config=str(victim_config), discover_timeout=DISCOVER) as victim:
+            use_a_session(victim)
+            assert victim.refused_replies == 0  # the forged replies never even arrived
+            assert discover_simulators(victim._zenoh) == [sim_id]  # the fake token is not forwarded
+        assert rogue.received == []
+    finally:
+        rogue.close()
+
+
+def test_the_simulator_user_may_serve_through_the_secure_router(secure_router, tls_material: Path):
+    """The rules let the simulator's own user serve (the counterpart of the test above)."""
+    endpoint, sim_id, tmp = secure_router
+    sim_config = zenoh_config_file(
+        "sim-secure.json5", tmp / "second-sim.json",
+        {"connect/endpoints": [endpoint], "transport/auth/usrpwd/password": TEST_USERS["sim"]}, base=tls_material,
+    )
+    second = Rogue(open_zenoh(config_file=str(sim_config)), unique_id("second-sim"), complete=False)
+    try:
+        victim_config = client_config(tmp, tls_material, endpoint, "lister-of-sims")
+        with SimClient(None, sim_id=sim_id, zenoh_config=str(victim_config), discover_timeout=DISCOVER) as client:
+            wait_until(lambda: second.fake_sim in discover_simulators(client._zenoh), "the second simulator's token", timeout=10)
+    finally:
+        second.close()
+
+
+def test_a_forged_reply_is_refused_without_access_control(sim_server, zenoh_session):
+    """Plain set-up: a rogue that appears after the hello cannot answer in the simulator's place."""
+    endpoint, sim_id = sim_server
+    with SimClient(endpoint, sim_id=sim_id) as client:
+        rogue = Rogue(open_zenoh(connect=[endpoint]), sim_id, complete=True)
+        try:
+            wait_until(lambda: rogue.received or (client.status(), False)[1], "the rogue to receive a request", timeout=10)
+            use_a_session(client)  # every answer is the simulator's, though the rogue replied first or too
+            assert client.refused_replies > 0
+        finally:
+            rogue.close()
+
+
+def test_an_impostor_answering_hello_is_refused(sim_server):
+    endpoint, sim_id = sim_server
+    rogue = Rogue(open_zenoh(connect=[endpoint]), sim_id, complete=False)
+    try:
+        time.sleep(DECLARATION_SPREAD)
+        with pytest.raises(SimulatorUnreachable) as caught:
+            SimClient(endpoint, sim_id=sim_id).close()
+        assert "impostor" in caught.value.message and "access control" in caught.value.message
+    finally:
+        rogue.close()
