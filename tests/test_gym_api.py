@@ -4,7 +4,10 @@ autoreset, rendering, NumPy infos and the finaliser, all against real simulator 
 from __future__ import annotations
 
 import gc
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -17,6 +20,8 @@ from protocol.client import SimClient
 from trainer.gym_vector import CoverageVectorEnv
 from trainer.registration import ENV_ID
 from trainer.remote_env import RemoteCoverageEnv
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
 def session_count(client: SimClient) -> int:
@@ -235,3 +240,35 @@ def test_an_env_collected_without_close_frees_its_session(sim_server):
         del env, shared, vec
         gc.collect()
         assert session_count(watcher) == 0  # and the watcher (the shared client) still answers
+
+
+def test_a_script_that_never_closes_its_envs_still_exits_and_stops_its_simulator(tmp_path):
+    """An open Zenoh session keeps a non-daemon thread: unreleased envs used to hang the interpreter's exit."""
+    script = tmp_path / "forget.py"
+    script.write_text(
+        "import gymnasium as gym, trainer\n"
+        "single = gym.make(trainer.ENV_ID)\n"
+        "vec = gym.make_vec(trainer.ENV_ID, num_envs=2)\n"
+        "single.reset(); vec.reset()\n"
+        "print(single.unwrapped.local_simulator.process.pid, vec.local_simulator.process.pid, flush=True)\n"
+    )
+    done = subprocess.run([sys.executable, str(script)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr
+    for pid in map(int, done.stdout.split()):
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
+
+
+def test_vector_env_answers_the_calls_libraries_make(sim_server):
+    endpoint, sim_id = sim_server
+    scenario = {"width": 5, "height": 4, "start": [0, 0], "obstacles": [[1, 0]]}
+    with CoverageVectorEnv(2, connect=endpoint, sim_id=sim_id, scenarios=[scenario]) as env:
+        env.reset()
+        assert env.call("render") == (None, None)  # what skrl calls after every step
+        assert [mask.tolist() for mask in env.call("action_masks")] == [[False, True, True, True]] * 2  # east is the obstacle
+        assert env.action_masks().shape == (2, 4)
+        assert env.get_attr("render_mode") == (None, None)
+        assert env.get_attr("observation_space")[0] == env.single_observation_space
+        with pytest.raises(AttributeError, match="no Python attribute 'seed'"):
+            env.get_attr("seed")
+        with pytest.raises(AttributeError, match="cannot set"):
+            env.set_attr("render_mode", ["rgb_array"] * 2)

@@ -4,18 +4,41 @@ An environment may start a local simulator process (no endpoint given, as ``covr
 does), open a :class:`~protocol.client.SimClient` and open sessions on it. They are kept in an
 :class:`EnvResources` that is released once: by ``close()``, or by a ``weakref.finalize``
 when the environment is garbage-collected without ``close()`` (a notebook that rebinds ``env``
-sixty-five times would otherwise fill the simulator's session table).
+sixty-five times would otherwise fill the simulator's session table). Whatever is still open
+when the interpreter exits is released before Python waits for its threads: an open Zenoh
+session keeps a non-daemon thread alive, and the process would never end.
 """
 
 from __future__ import annotations
 
 import contextlib
+import threading
 import weakref
 from typing import Any, Callable
 
 from protocol.client import SimClient
 from protocol.errors import ProtocolError
 from trainer.local_sim import LocalSimulator
+
+
+# The finalisers of the resources not released yet, run at interpreter exit.
+_OPEN: set[weakref.finalize] = set()
+
+
+def _release_all_at_exit() -> None:
+    """Release every environment's resources still open (runs before Python joins its threads)."""
+    for finaliser in list(_OPEN):
+        finaliser()
+
+
+# threading's exit hooks run before the interpreter waits for non-daemon threads (atexit's run after).
+_register = getattr(threading, "_register_atexit", None)
+if _register is not None:
+    _register(_release_all_at_exit)
+else:  # pragma: no cover - CPython has had threading._register_atexit since 3.9
+    import atexit
+
+    atexit.register(_release_all_at_exit)
 
 
 class EnvResources:
@@ -66,8 +89,13 @@ class EnvResources:
         :return: the finaliser; calling it releases at once (and only once): ``owner.close()``
             should call it.
         """
-        finaliser = weakref.finalize(owner, self.release)
-        # At interpreter exit the client's token disappears with the process and the simulator
-        # frees its sessions itself (PROTOCOL.md 8); a local simulator ends with its parent.
-        finaliser.atexit = False
+        finaliser: weakref.finalize
+
+        def release() -> None:
+            _OPEN.discard(finaliser)
+            self.release()
+
+        finaliser = weakref.finalize(owner, release)
+        finaliser.atexit = False  # _release_all_at_exit runs it earlier
+        _OPEN.add(finaliser)
         return finaliser

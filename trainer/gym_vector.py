@@ -209,6 +209,52 @@ class CoverageVectorEnv(VectorEnv):
         """
         return self._masks.copy()
 
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        """
+        What ``SyncVectorEnv.call`` gives for the environments' method or attribute ``name``,
+        one value per environment. The environments live in the simulator: only ``action_masks``
+        (from the last reply), ``render`` (``None``: no render mode) and the attributes of
+        :meth:`get_attr` are answered.
+
+        :raises AttributeError: for any other name.
+        """
+        if name == "action_masks":
+            return tuple(self._masks.copy())
+        if name == "render":
+            return (None,) * self.num_envs
+        return self.get_attr(name)
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        """
+        One value per environment of ``render_mode``, ``metadata``, ``settings``,
+        ``observation_space`` or ``action_space`` (the single environment's).
+
+        :raises AttributeError: for any other name.
+        """
+        values = {
+            "render_mode": self.render_mode,
+            "metadata": self.metadata,
+            "settings": self.settings,
+            "observation_space": self.single_observation_space,
+            "action_space": self.single_action_space,
+        }
+        if name not in values:
+            raise AttributeError(
+                f"the environments live in the simulator: they have no Python attribute {name!r} "
+                f"(available: action_masks, render, {', '.join(values)})"
+            )
+        return (values[name],) * self.num_envs
+
+    def set_attr(self, name: str, values: Any) -> None:
+        """Remote environments have no Python attributes to set."""
+        raise AttributeError(f"cannot set {name!r}: the environments live in the simulator")
+
+    def __enter__(self) -> "CoverageVectorEnv":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
     def close_extras(self, **kwargs: Any) -> None:
         """Close the sessions and, when this object opened them, the client and the local simulator."""
         self._release()
