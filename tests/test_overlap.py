@@ -1,0 +1,153 @@
+"""Overlapped rollouts (trainer/overlap.py) against SB3's synchronous loop, on a real simulator.
+
+Each test builds two identical grouped environments (one session per group on a simulator
+process) and two models from the same seed: one collects its rollouts with SB3's own loop, the
+other with the overlapped pipeline. Every rollout buffer (observations, actions, rewards,
+episode starts, values, log-probabilities, returns, advantages, action masks) must be equal bit
+for bit, and so must the parameters after the updates.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from sb3_contrib import MaskablePPO
+from stable_baselines3 import A2C, PPO
+from stable_baselines3.common.callbacks import BaseCallback
+
+from protocol.client import SimClient
+from trainer.grouped_vec_env import GroupedVecEnv, split_groups
+from trainer.overlap import OverlappedRollouts, can_overlap, overlapped_class
+from trainer.vec_env import RemoteVecEnv
+
+BUFFER_FIELDS = ("observations", "actions", "rewards", "episode_starts", "values", "log_probs", "returns", "advantages")
+
+
+class BufferRecorder(BaseCallback):
+    """Keeps a copy of the rollout buffer at the end of every rollout."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rollouts: list[dict[str, np.ndarray]] = []
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buffer = self.model.rollout_buffer
+        fields = [*BUFFER_FIELDS, *(["action_masks"] if hasattr(buffer, "action_masks") else [])]
+        self.rollouts.append({name: getattr(buffer, name).copy() for name in fields})
+
+
+def grouped_env(client: SimClient, n_envs: int, n_groups: int, **settings) -> GroupedVecEnv:
+    """``n_envs`` environments in ``n_groups`` RemoteVecEnvs (one session each) on ``client``'s simulator."""
+    base = {"obstacles": 5, "max_steps": 12, **settings}  # short episodes: collisions and timeouts happen
+    return split_groups(n_envs, n_groups, lambda share, offset: RemoteVecEnv(share, client=client, seed=100 + offset, **base))
+
+
+def train(cls, client: SimClient, n_envs: int, n_groups: int, rollouts: int, **params):
+    """Train ``cls`` from seed 0 for ``rollouts`` rollouts; return its buffers, parameters and env."""
+    env = grouped_env(client, n_envs, n_groups)
+    try:
+        model = cls("MlpPolicy", env, seed=0, device="cpu", **params)
+        recorder = BufferRecorder()
+        model.learn(total_timesteps=rollouts * params["n_steps"] * n_envs, callback=recorder)
+        parameters = [p.detach().clone() for p in model.policy.parameters()]
+        return recorder.rollouts, parameters, model, env
+    finally:
+        env.close()
+
+
+def assert_same_training(synchronous, overlapped) -> None:
+    sync_rollouts, sync_params, _, _ = synchronous
+    over_rollouts, over_params, _, _ = overlapped
+    assert len(sync_rollouts) == len(over_rollouts) > 0
+    for k, (a, b) in enumerate(zip(sync_rollouts, over_rollouts)):
+        assert a.keys() == b.keys()
+        for name in a:
+            assert a[name].shape == b[name].shape, f"rollout {k}: {name} shapes differ"
+            assert np.array_equal(a[name], b[name]), f"rollout {k}: {name} differs"
+    for p, q in zip(sync_params, over_params):
+        assert torch.equal(p, q)
+
+
+@pytest.mark.parametrize(
+    "algo, n_envs, n_groups, params",
+    [
+        (PPO, 4, 2, {"n_steps": 48, "batch_size": 64, "n_epochs": 2}),
+        (PPO, 5, 3, {"n_steps": 24, "batch_size": 40, "n_epochs": 1}),
+        (A2C, 1, 1, {"n_steps": 5}),
+        (MaskablePPO, 3, 2, {"n_steps": 32, "batch_size": 32, "n_epochs": 1}),
+    ],
+    ids=["ppo-4envs-2groups", "ppo-5envs-3groups", "a2c-1env", "maskable-3envs-2groups"],
+)
+def test_overlapped_rollouts_fill_the_same_buffer_as_sb3(sim_server, algo, n_envs, n_groups, params):
+    endpoint, sim_id = sim_server
+    rollouts = 3 if algo is A2C else 2
+    with SimClient(endpoint, sim_id=sim_id) as client:
+        synchronous = train(algo, client, n_envs, n_groups, rollouts, **params)
+        overlapped = train(overlapped_class(algo), client, n_envs, n_groups, rollouts, **params)
+    _, _, model, env = overlapped
+    assert can_overlap(model, env)
+    assert env.max_in_flight == n_groups  # every group had a step in flight at once
+    episodes = [r["episode_starts"].sum() for r in synchronous[0]]
+    assert sum(episodes) > 0  # episodes ended inside the rollouts (resets are part of the check)
+    assert_same_training(synchronous, overlapped)
+
+
+def test_no_overlap_flag_uses_sb3s_loop(sim_server):
+    endpoint, sim_id = sim_server
+    with SimClient(endpoint, sim_id=sim_id) as client:
+        env = grouped_env(client, 2, 2)
+        try:
+            model = overlapped_class(PPO)("MlpPolicy", env, seed=0, device="cpu", n_steps=8, batch_size=16, n_epochs=1)
+            model.overlap = False
+            model.learn(total_timesteps=16)
+        finally:
+            env.close()
+    assert model.num_timesteps == 16
+    assert env.max_in_flight == 2  # SB3's loop steps both groups at once through step_wait, never one alone
+
+
+def test_grouped_env_concatenates_its_groups(sim_server):
+    endpoint, sim_id = sim_server
+    with SimClient(endpoint, sim_id=sim_id) as client:
+        env = grouped_env(client, 3, 2)
+        try:
+            assert env.num_envs == 3 and env.slices == [slice(0, 2), slice(2, 3)]
+            obs = env.reset()
+            assert obs.shape == (3, *env.observation_space.shape)
+            masks = env.env_method("action_masks", indices=[2, 0])
+            assert len(masks) == 2 and all(m.shape == (4,) for m in masks)
+            obs, rewards, dones, infos = env.step(np.zeros(3, dtype=np.int64))
+            assert obs.shape[0] == rewards.shape[0] == dones.shape[0] == len(infos) == 3
+            env.step_group_async(1, np.zeros(1, dtype=np.int64))
+            with pytest.raises(RuntimeError, match="already stepping"):
+                env.step_group_async(1, np.zeros(1, dtype=np.int64))
+            assert len(env.step_group_wait(1)[3]) == 1
+            with pytest.raises(RuntimeError, match="is not stepping"):
+                env.step_group_wait(0)
+        finally:
+            env.close()
+
+
+def test_bad_groupings_are_refused_with_what_to_do(sim_server):
+    endpoint, sim_id = sim_server
+    with pytest.raises(ValueError, match="at least one group"):
+        GroupedVecEnv([])
+    with pytest.raises(ValueError, match=r"cannot split 2 environment\(s\) into 3 group\(s\)"):
+        split_groups(2, 3, lambda share, offset: None)
+    with SimClient(endpoint, sim_id=sim_id) as client:
+        small = RemoteVecEnv(1, client=client, obstacles=0, seed=0)
+        wide = RemoteVecEnv(1, client=client, obstacles=0, seed=0, observation="egocentric")
+        try:
+            with pytest.raises(ValueError, match="group 1 has other spaces than group 0"):
+                GroupedVecEnv([small, wide])
+        finally:
+            small.close()
+            wide.close()
+    with pytest.raises(ValueError, match="only PPO, A2C, MaskablePPO"):
+        overlapped_class(dict)
+    assert issubclass(overlapped_class(PPO), OverlappedRollouts)
+    assert overlapped_class(overlapped_class(A2C)) is overlapped_class(A2C)
