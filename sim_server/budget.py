@@ -5,9 +5,10 @@ sequence of requests may exhaust its memory. Both are bounded up front, at ``cre
 settings alone (PROTOCOL.md section 8, docs/deployment.md section 8):
 
 - **Work** of resetting every environment of the session once, in *work units* (one unit is
-  about one grid cell handled by a reset, a few microseconds): per environment, its cells, plus
-  ``OBSTACLE_WORK`` per obstacle (each is a pymunk body to build), plus, for ``completable``
-  random layouts, the expected number of redraws times the cost of one draw. A session whose
+  about one grid cell handled by a reset, about 4 microseconds here): per environment,
+  ``ENV_RESET_WORK``, plus ``OBSTACLE_WORK`` per obstacle (each is a pymunk body to build),
+  plus its cells and ``DRAW_WORK`` for each layout drawn (``completable`` random layouts are
+  redrawn: their expected number of draws counts). A session whose
   full reset would exceed the request budget (``max_request_work``) is refused with
   ``invalid_settings``: no reset or step of an accepted session (a step resets at most every
   environment) can cost more. ``create`` itself costs ``ENV_CREATE_WORK`` per environment.
@@ -34,10 +35,14 @@ from sim_server.layouts import random_layout
 from sim_server.settings import WorldSettings
 
 # Work units (about 4 microseconds each here).
+ENV_RESET_WORK = 200  # resetting one environment, besides its layout: ~0.8 ms
 OBSTACLE_WORK = 50  # building one obstacle's pymunk body: ~200 us
 DRAW_WORK = 25  # drawing one random layout, besides its cells
 ENV_CREATE_WORK = 75  # building one environment's pymunk space at create: ~0.3 ms
-DEFAULT_MAX_REQUEST_WORK = 131_072  # ~0.5 s here; e.g. 1024 environments of 9 x 9, or 32 of 64 x 64
+# ~0.5 s on an idle machine here (2-3 times that with the machine loaded). Fits e.g. 428
+# environments of 9 x 9 without obstacles, 162 with 10 obstacles, 30 of 64 x 64, or 1 of
+# 64 x 64 with 2,000 obstacles.
+DEFAULT_MAX_REQUEST_WORK = 131_072
 # Sessions whose full reset costs less than this are served inline; heavier ones in turn.
 LIGHT_SESSION_WORK = 8_192
 
@@ -110,7 +115,7 @@ def estimate(settings: WorldSettings) -> SessionCost:
     draws = 1.0
     if settings.scenarios is None and settings.completable:
         draws = _expected_completable_draws(settings, obstacles)
-    reset_work = int(draws * (cells + DRAW_WORK)) + cells + OBSTACLE_WORK * obstacles
+    reset_work = ENV_RESET_WORK + int(draws * (cells + DRAW_WORK)) + OBSTACLE_WORK * obstacles
     return SessionCost(
         num_envs=settings.num_envs,
         reset_work_per_env=reset_work,
@@ -167,9 +172,9 @@ class Budget:
             raise ProtocolError(
                 "invalid_settings",
                 f"resetting this session would cost {work} work units ({cost.num_envs} environments x "
-                f"{per_env}: cells + {OBSTACLE_WORK} per obstacle + layout draws), above this simulator's "
+                f"{per_env}: {ENV_RESET_WORK} + {OBSTACLE_WORK} per obstacle + cells and {DRAW_WORK} per layout drawn), above this simulator's "
                 f"budget of {self.max_request_work} per request (limits.max_request_work, --max-request-work); "
-                + (f"use at most {fits} environments per session, or a smaller grid or fewer obstacles"
+                + (f"use at most {fits} environment(s) per session, or a smaller grid or fewer obstacles"
                    if fits else "use a smaller grid or fewer obstacles"),
             )
 

@@ -145,7 +145,7 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     parser.add_argument("--max-envs", type=_positive_int, default=DEFAULT_MAX_ENVS, metavar="N", help="most environments per session (default %(default)s)")
     parser.add_argument("--max-request-bytes", type=_positive_int, default=DEFAULT_MAX_REQUEST_BYTES, metavar="N", help="largest request payload accepted; Zenoh drops messages over N + 64 KiB (default %(default)s)")
     parser.add_argument("--max-sessions-per-client", type=_positive_int, default=DEFAULT_MAX_SESSIONS_PER_CLIENT, metavar="N", help="most sessions one client may hold (default %(default)s)")
-    parser.add_argument("--max-request-work", type=_positive_int, default=DEFAULT_MAX_REQUEST_WORK, metavar="UNITS", help="work budget of one request: a session whose full reset costs more (cells + 50 per obstacle + layout draws, per environment) is refused (default %(default)s)")
+    parser.add_argument("--max-request-work", type=_positive_int, default=DEFAULT_MAX_REQUEST_WORK, metavar="UNITS", help="work budget of one request: a session whose full reset costs more (per environment: 200 + 50 per obstacle + cells and 25 per layout drawn) is refused (default %(default)s)")
     parser.add_argument("--max-memory-mb", type=_positive_int, default=DEFAULT_MAX_MEMORY_BYTES // (1024 * 1024), metavar="MB", help="memory budget of all sessions together, estimated at create (default %(default)s)")
     parser.add_argument("--log-level", choices=LOG_LEVELS, default="info", help="log level of the stderr log (default %(default)s)")
     parser.set_defaults(func=run_serve)
