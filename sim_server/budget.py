@@ -43,8 +43,9 @@ ENV_CREATE_WORK = 75  # building one environment's pymunk space at create: ~0.3 
 # environments of 9 x 9 without obstacles, 162 with 10 obstacles, 30 of 64 x 64, or 1 of
 # 64 x 64 with 2,000 obstacles.
 DEFAULT_MAX_REQUEST_WORK = 131_072
-# Sessions whose full reset costs less than this are served inline; heavier ones in turn.
-LIGHT_SESSION_WORK = 8_192
+# Sessions whose full reset costs at most this are served inline (e.g. 64 environments of
+# 9 x 9 with 10 obstacles: 51,584); heavier ones in turn.
+LIGHT_SESSION_WORK = 65_536
 
 # Memory, in bytes.
 ENV_BYTES = 110_000  # an environment's pymunk space and bookkeeping (measured: 70-105 KB)

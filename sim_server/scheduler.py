@@ -7,12 +7,15 @@ a :class:`FairScheduler` instead: one worker thread runs them, taking the client
 requests in turn (round robin), so that a client queueing many heavy requests delays another
 client's by at most one of its own, and the light requests of everybody never wait for them.
 Each client may have a few requests waiting; more are refused with ``limit_reached``.
+The worker also rests after each task as long as the task ran (a duty cycle of one half), so
+heavy requests never take more than half of a core from the light ones, even back to back.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import OrderedDict, deque
 from typing import Callable
 
@@ -22,6 +25,8 @@ logger = logging.getLogger("covrl.sim")
 
 DEFAULT_MAX_WAITING_PER_CLIENT = 4
 DEFAULT_MAX_WAITING = 256
+# The worker's share of time spent running tasks when they come back to back.
+DEFAULT_DUTY_CYCLE = 0.5
 
 
 class Task:
@@ -43,12 +48,17 @@ class FairScheduler:
 
     :param max_waiting_per_client: tasks one client may have waiting (``limit_reached`` beyond)
     :param max_waiting: tasks all clients together may have waiting
+    :param duty_cycle: after a task that ran ``t`` seconds the worker rests
+        ``t * (1 / duty_cycle - 1)`` seconds (1.0: never rests)
     """
 
     def __init__(self, max_waiting_per_client: int = DEFAULT_MAX_WAITING_PER_CLIENT,
-                 max_waiting: int = DEFAULT_MAX_WAITING) -> None:
+                 max_waiting: int = DEFAULT_MAX_WAITING, duty_cycle: float = DEFAULT_DUTY_CYCLE) -> None:
+        if not 0.0 < duty_cycle <= 1.0:
+            raise ValueError(f"duty_cycle must be in (0, 1], got {duty_cycle!r}")
         self.max_waiting_per_client = max_waiting_per_client
         self.max_waiting = max_waiting
+        self.duty_cycle = duty_cycle
         self._queues: OrderedDict[str, deque[Task]] = OrderedDict()
         self._waiting = 0
         self._changed = threading.Condition()
@@ -119,7 +129,11 @@ class FairScheduler:
 
     def _work(self) -> None:
         while (task := self._next()) is not None:
+            started = time.monotonic()
             try:
                 task.run()
             except Exception:  # run never raises by contract; never let the worker die
                 logger.exception("a heavy request failed outside its answer")
+            rest = (time.monotonic() - started) * (1.0 / self.duty_cycle - 1.0)
+            with self._changed:  # woken early only by close()
+                self._changed.wait_for(lambda: self._closed, timeout=rest)
