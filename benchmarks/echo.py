@@ -33,13 +33,13 @@ def _reply_with_payload(query: zenoh.Query) -> None:
     query.reply(query.key_expr, query.payload if query.payload is not None else b"")
 
 
-def serve(listen: str, echo_id: str) -> int:
-    """Serve echoes on ``listen`` until SIGINT/SIGTERM.
+def serve(listen: str, echo_id: str, low_latency: bool = False) -> int:
+    """Serve echoes on ``listen`` until SIGINT/SIGTERM (with Zenoh's low-latency transport if asked).
 
     :return: the exit code (0)
     """
     stop = StopSignal()
-    zsession = open_zenoh(listen=[listen])
+    zsession = open_zenoh(listen=[listen], low_latency=low_latency)
     queryable = zsession.declare_queryable(rpc_queryable(echo_id), _reply_with_payload)
     print(f"covrl-sim {echo_id} ready on {listen}", flush=True)
     stop.wait()
@@ -52,11 +52,14 @@ class EchoProcess(LocalSimulator):
     """A ``python -m benchmarks.echo`` child process on a free loopback port (a context manager).
 
     :param echo_id: the id in its key expression (default: ``echo-`` + random hex)
+    :param low_latency: open Zenoh with its low-latency transport (clients must too)
     """
 
-    def __init__(self, echo_id: str | None = None) -> None:
+    def __init__(self, echo_id: str | None = None, low_latency: bool = False) -> None:
         super().__init__(sim_id=echo_id)
         self.command = [sys.executable, "-m", "benchmarks.echo", "--listen", self.endpoint, "--id", self.sim_id]
+        if low_latency:
+            self.command.append("--low-latency")
 
 
 class EchoClient:
@@ -65,11 +68,12 @@ class EchoClient:
     :param endpoint: the echo's endpoint
     :param echo_id: the echo's id
     :param timeout: query timeout in seconds
+    :param low_latency: Zenoh's low-latency transport (as the echo process must have)
     :raises TimeoutError: when the echo does not answer within ``CONNECT_TIMEOUT`` seconds
     """
 
-    def __init__(self, endpoint: str, echo_id: str, timeout: float = 5.0) -> None:
-        self._zenoh = open_zenoh(connect=[endpoint])
+    def __init__(self, endpoint: str, echo_id: str, timeout: float = 5.0, low_latency: bool = False) -> None:
+        self._zenoh = open_zenoh(connect=[endpoint], low_latency=low_latency)
         self._querier = self._zenoh.declare_querier(
             rpc_key(echo_id, "step"), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
         )
@@ -105,8 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.echo", description=__doc__.splitlines()[0])
     parser.add_argument("--listen", required=True, metavar="EP", help="endpoint to listen on, e.g. tcp/127.0.0.1:7448")
     parser.add_argument("--id", required=True, type=lambda s: validate_id(s, "echo id"), help="id in the key expression")
+    parser.add_argument("--low-latency", action="store_true", help="Zenoh's low-latency transport, QoS off")
     args = parser.parse_args(argv)
-    return serve(args.listen, args.id)
+    return serve(args.listen, args.id, args.low_latency)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import secrets
 import threading
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -91,6 +92,10 @@ class SimClient:
     :param timeout: query timeout in seconds (``create`` uses at least ``CREATE_TIMEOUT``)
     :param discover_timeout: how long to wait for the simulator to appear, in seconds
     :param client_id: this client's id; default ``"client-"`` + 16 random hex characters
+    :param spin: seconds to poll for a reply before blocking on it (default 0: block at once).
+        Polling saves the wake-up of a blocked thread when the reply comes quickly and a core
+        is free; on a busy machine it takes CPU from the simulator. It holds the GIL between
+        polls, so leave it at 0 for clients used from several threads
     :raises SimulatorUnreachable: when no (matching) simulator answers in ``discover_timeout``
     :raises ProtocolError: code ``version_mismatch`` when the simulator refuses our protocol
     :raises ValueError: on a malformed endpoint or id
@@ -105,7 +110,11 @@ class SimClient:
         timeout: float = 5.0,
         discover_timeout: float = 5.0,
         client_id: str | None = None,
+        spin: float = 0.0,
     ) -> None:
+        if not isinstance(spin, (int, float)) or isinstance(spin, bool) or not 0 <= spin < 1:
+            raise ValueError(f"spin must be a number of seconds in [0, 1), got {spin!r}")
+        self.spin = float(spin)
         self.endpoints: list[str] = [connect] if isinstance(connect, str) else list(connect or [])
         self.zenoh_config = zenoh_config
         self.timeout = float(timeout)
@@ -271,7 +280,7 @@ class SimClient:
         if self._closed:
             raise ProtocolError("bad_request", "this SimClient is closed; open a new one")
         replies = self._send(op, encode(payload), timeout)
-        while (reply := _next_reply(replies)) is not None and not self._from_simulator(reply, op):
+        while (reply := _next_reply(replies, self.spin)) is not None and not self._from_simulator(reply, op):
             pass
         return self._interpret(op, reply, timeout)
 
@@ -401,9 +410,16 @@ class SimClient:
         return f"SimClient(sim_id={self.sim_id!r}, client_id={self.client_id!r}, {state})"
 
 
-def _next_reply(replies: Any) -> zenoh.Reply | None:
-    """The next reply of a query, or None once the query has ended."""
+def _next_reply(replies: Any, spin: float = 0.0) -> zenoh.Reply | None:
+    """The next reply of a query, or None once the query has ended; polls ``spin`` seconds before blocking."""
     try:
+        if spin > 0:
+            clock = time.perf_counter
+            deadline = clock() + spin
+            while clock() < deadline:
+                reply = replies.try_recv()
+                if reply is not None:
+                    return reply
         return replies.recv()
     except zenoh.ZError:
         return None

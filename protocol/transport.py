@@ -128,6 +128,7 @@ def make_config(
     listen: str | Sequence[str] | None = None,
     config_file: str | None = None,
     max_message_size: int | None = None,
+    low_latency: bool = False,
 ) -> zenoh.Config:
     """Build the Zenoh configuration used by :func:`open_zenoh`.
 
@@ -139,6 +140,10 @@ def make_config(
     :param max_message_size: cap on the size of one received Zenoh message, in bytes
         (``transport.link.rx.max_message_size``; Zenoh's default is 1 GiB): a larger message is
         dropped before it is buffered. A smaller cap in ``config_file`` is kept.
+    :param low_latency: Zenoh's low-latency unicast transport, QoS off
+        (``transport/unicast/lowlatency``): fewer threads and queues per message. Both ends of
+        a link must agree, so it is for set-ups where every peer opens Zenoh the same way (the
+        benchmarks' echo); covrl's simulator and trainer keep the defaults.
     :return: the configuration
     :raises ValueError: on a malformed endpoint (the message names it) or an unreadable file
     """
@@ -172,6 +177,9 @@ def make_config(
         current = _get(config, "transport/link/rx/max_message_size")
         if not isinstance(current, int) or current > max_message_size:
             config.insert_json5("transport/link/rx/max_message_size", str(max_message_size))
+    if low_latency:
+        config.insert_json5("transport/unicast/lowlatency", "true")
+        config.insert_json5("transport/unicast/qos/enabled", "false")
     return config
 
 
@@ -180,6 +188,7 @@ def open_zenoh(
     listen: str | Sequence[str] | None = None,
     config_file: str | None = None,
     max_message_size: int | None = None,
+    low_latency: bool = False,
 ) -> zenoh.Session:
     """Open a Zenoh session in peer mode (shared memory off).
 
@@ -189,6 +198,7 @@ def open_zenoh(
     :param config_file: a Zenoh JSON5 configuration file, loaded first; ``connect`` and
         ``listen`` are then added to its endpoints
     :param max_message_size: cap on one received message, in bytes (see :func:`make_config`)
+    :param low_latency: Zenoh's low-latency transport (see :func:`make_config`)
     :return: the open session (close it with ``session.close()``)
     :raises ValueError: on a malformed endpoint or an unusable configuration; the message
         names the culprit
@@ -196,7 +206,7 @@ def open_zenoh(
     """
     global _opened_in_this_process
     check_not_forked()
-    config = make_config(connect, listen, config_file, max_message_size)
+    config = make_config(connect, listen, config_file, max_message_size, low_latency)
     _opened_in_this_process = True
     try:
         return zenoh.open(config)
