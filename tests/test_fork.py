@@ -52,37 +52,33 @@ def run_scenario(tmp_path: Path, endpoint: str, body: str) -> subprocess.Complet
         raise AssertionError(f"the scenario hung for {SCENARIO_TIMEOUT:g} s:\n{exc.stdout}\n{exc.stderr}") from None
 
 
-def test_gymnasium_async_vector_env_with_fork_fails_at_once_saying_spawn(sim_server, tmp_path: Path):
+# Vector envs whose workers are forked from a process that had opened Zenoh (import, call).
+# SB3's own default is forkserver where available (a fresh interpreter, no Zenoh inherited: it
+# works like spawn); ``fork`` is what hung. gymnasium forks by default on Linux.
+FORKING_VECTOR_ENVS = {
+    "gymnasium AsyncVectorEnv (default context)": (
+        "from gymnasium.vector import AsyncVectorEnv as VectorEnv", "VectorEnv([make, make])"),
+    "stable-baselines3 SubprocVecEnv (fork)": (
+        "from stable_baselines3.common.vec_env import SubprocVecEnv as VectorEnv",
+        'VectorEnv([make, make], start_method="fork")'),
+}
+
+
+@pytest.mark.parametrize("name", list(FORKING_VECTOR_ENVS))
+def test_forked_workers_fail_at_once_saying_spawn(sim_server, tmp_path: Path, name: str):
     endpoint, _ = sim_server
-    result = run_scenario(tmp_path, endpoint, """
-        import gymnasium as gym
+    imports, construct = FORKING_VECTOR_ENVS[name]
+    result = run_scenario(tmp_path, endpoint, f"""
+        {imports}
         open_and_close_one()
         try:
-            gym.vector.AsyncVectorEnv([make, make])  # the default context: fork on Linux
+            {construct}
         except Exception as exc:
             print("failed:", type(exc).__name__)
         else:
             print("unexpectedly worked")
     """)
     assert "failed:" in result.stdout, result.stdout + result.stderr
-    assert "ForkedProcessError" in result.stderr and "'spawn' start method" in result.stderr, result.stderr
-
-
-def test_stable_baselines3_subproc_vec_env_with_fork_fails_at_once_saying_spawn(sim_server, tmp_path: Path):
-    """SB3's own default is forkserver where available (a fresh interpreter, no Zenoh inherited:
-    it works like spawn); ``fork`` is what hung."""
-    endpoint, _ = sim_server
-    result = run_scenario(tmp_path, endpoint, """
-        from stable_baselines3.common.vec_env import SubprocVecEnv
-        open_and_close_one()
-        try:
-            SubprocVecEnv([make, make], start_method="fork")
-        except Exception as exc:
-            print("fork failed:", type(exc).__name__)
-        else:
-            print("unexpectedly worked")
-    """)
-    assert "fork failed:" in result.stdout, result.stdout + result.stderr
     assert "ForkedProcessError" in result.stderr and "'spawn' start method" in result.stderr, result.stderr
 
 
