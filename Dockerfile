@@ -5,8 +5,14 @@
 #   docker run --rm covrl covrl --help
 #
 # docker-compose.yml runs a router, simulators and a trainer from it; see docs/deployment.md.
+#
+# Build arguments for hosts without a registry or without PyPI (deploy/compose_test.sh uses them):
+# BASE_IMAGE, any image with Python 3.11 whose `pip` is on PATH (deploy/base-image.sh makes one
+# from Debian packages); PIP_INDEX_URL, PIP_EXTRA_INDEX_URL, PIP_FIND_LINKS, PIP_TRUSTED_HOST
+# (pip's own settings, used while building only) and TORCH_INDEX_URL, the index torch comes from.
 
-FROM python:3.11-slim
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
 
 # No .pyc files in the image, unbuffered logs (a container's stdout goes straight to `docker logs`).
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -16,6 +22,10 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 # torch first, from the CPU wheel index and pinned: the default index would pull a CUDA build
 # several GB large. pyproject.toml pins the same version, so `.[train]` keeps this one.
+ARG PIP_INDEX_URL=https://pypi.org/simple
+ARG PIP_EXTRA_INDEX_URL=
+ARG PIP_FIND_LINKS=
+ARG PIP_TRUSTED_HOST=
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 RUN pip install --index-url "$TORCH_INDEX_URL" "torch==$TORCH_VERSION"

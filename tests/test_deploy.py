@@ -131,7 +131,10 @@ def test_dockerfile_pins_cpu_torch_and_drops_root():
     dockerfile = DOCKERFILE.read_text()
     pyproject = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())
     (torch_pin,) = [d for d in pyproject["project"]["optional-dependencies"]["train"] if d.startswith("torch")]
-    assert dockerfile.splitlines()[[line.startswith("FROM ") for line in dockerfile.splitlines()].index(True)] == "FROM python:3.11-slim"
+    # The base is a build argument (deploy/base-image.sh makes one without a registry); users get python:3.11-slim.
+    (base_arg,) = re.findall(r"^ARG BASE_IMAGE=(\S+)$", dockerfile, flags=re.MULTILINE)
+    assert base_arg == "python:3.11-slim"
+    assert re.findall(r"^FROM (.+)$", dockerfile, flags=re.MULTILINE) == ["${BASE_IMAGE}"]
     assert f"ARG TORCH_VERSION={torch_pin.split('==')[1]}" in dockerfile
     assert "whl/cpu" in dockerfile and 'pip install ".[train]"' in dockerfile
     users = re.findall(r"^USER (\S+)", dockerfile, flags=re.MULTILINE)
