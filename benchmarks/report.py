@@ -96,6 +96,26 @@ def _channel(rows: list[dict[str, Any]]) -> list[str]:
         "",
         *_table(header, body),
         "",
+        *_floors(rows),
+    ]
+
+
+def _floors(rows: list[dict[str, Any]]) -> list[str]:
+    if "floors" not in rows[0]:
+        return []
+    body = [[str(r["num_envs"]), *(_us(r[kind]["p50_us"]) for kind in ("socket", "echo", "echo_low_latency", "remote", "remote_spin")),
+             _ratio(r["floors"]["remote_over_socket"]), _ratio(r["floors"]["echo_low_latency_over_echo"]),
+             _ratio(r["floors"]["remote_spin_over_echo"])] for r in rows]  # fmt: skip
+    header = ["envs", "socket p50 (µs)", "echo p50", "low-latency echo p50", "remote p50", "remote, spinning client p50",
+              "remote / socket", "low-latency echo / echo", "spinning remote / echo"]  # fmt: skip
+    return [
+        "Floors, in the same loops: *socket*, a raw TCP ping-pong of the same bytes with another Python "
+        "process; *low-latency echo*, the echo with Zenoh's `transport/unicast/lowlatency` and QoS off on "
+        "both sides; *spinning client*, `RemoteSession.step` through a `SimClient(spin=...)` that polls for "
+        "its reply before blocking.",
+        "",
+        *_table(header, body),
+        "",
     ]
 
 
@@ -108,9 +128,11 @@ def _train(rows: list[dict[str, Any]]) -> list[str]:
             f"n_steps {params['n_steps']}, batch {params['batch_size']}, epochs {params['n_epochs']}",
             _int(r["remote"]["fps"]), _int(r["in_process"]["fps"]), _ratio(r["ratios"]["fps"]),
             _int(r["remote"]["rollout_fps"]), _int(r["in_process"]["rollout_fps"]), _ratio(r["ratios"]["rollout_fps"]),
+            *_overlap_cells(r),
         ])  # fmt: skip
     header = ["setting", "envs", "PPO", "remote fps", "in-process fps", "ratio",
-              "remote rollout fps", "in-process rollout fps", "ratio"]  # fmt: skip
+              "remote rollout fps", "in-process rollout fps", "ratio",
+              *(["overlapped fps (groups)", "ratio", "overlapped rollout fps", "ratio"] if "overlap" in rows[0] else [])]  # fmt: skip
     first = rows[0]
     return [
         "## PPO training (Stable-Baselines3)",
@@ -122,11 +144,21 @@ def _train(rows: list[dict[str, Any]]) -> list[str]:
         f"torch on {first['torch_threads']} thread(s). *fps*: timesteps over the whole `learn` "
         "(rollouts and updates); *rollout fps*: timesteps over the rollout phases only. "
         f"{first['timesteps'] // first['hyperparams']['n_steps'] // first['n_envs']} rollouts per run, "
-        f"medians over {first['remote']['repeats']} runs, remote and in-process alternating.",
+        f"medians over {first['remote']['repeats']} runs, remote and in-process alternating. "
+        "*overlapped*: through Zenoh with the overlapped collector (`trainer/overlap.py`), the "
+        "environments in the groups shown, one session each.",
         "",
         *_table(header, body),
         "",
     ]
+
+
+def _overlap_cells(row: dict[str, Any]) -> list[str]:
+    if "overlap" not in row:
+        return []
+    overlap, ratios = row["overlap"], row["overlap_ratios"]
+    return [f"{_int(overlap['fps'])} ({row['groups']})", _ratio(ratios["fps"]),
+            _int(overlap["rollout_fps"]), _ratio(ratios["rollout_fps"])]  # fmt: skip
 
 
 def _gym(rows: list[dict[str, Any]]) -> list[str]:

@@ -10,6 +10,12 @@ process). Two settings are measured:
 - ``throughput``: 16 environments, ``n_steps`` 256 (4096 steps per rollout) and
   ``batch_size`` 1024, the other hyperparameters the paper's.
 
+Three ways are timed, in alternation: ``remote`` (SB3's synchronous loop through Zenoh, the
+old way), ``overlap`` (through Zenoh with the overlapped collector of :mod:`trainer.overlap`:
+the environments in :data:`OVERLAP_GROUPS` groups, one session each, so that the simulator
+steps one group while the policy acts for the other; with one environment only the
+bookkeeping overlaps) and ``in_process``.
+
 Torch runs on one thread, as ``covrl train`` does by default. ``fps`` is SB3's: timesteps over
 the whole ``learn`` (rollouts and gradient updates); ``rollout_fps`` counts only the time
 spent collecting rollouts, where the simulator and the transport are.
@@ -30,6 +36,8 @@ from benchmarks.timing import median
 from protocol.client import SimClient
 from trainer.hyperparams import algorithm_class, default_hyperparams
 from trainer.local_sim import LocalSimulator
+from trainer.grouped_vec_env import split_groups
+from trainer.overlap import overlapped_class
 from trainer.vec_env import RemoteVecEnv
 
 OBSTACLES = 5
@@ -38,6 +46,8 @@ SETTINGS: dict[str, tuple[int, dict[str, Any]]] = {
     "paper": (1, {}),
     "throughput": (16, {"n_steps": 256, "batch_size": 1024}),
 }
+# Groups of the overlapped collector: two where there are environments to split, else one.
+OVERLAP_GROUPS = {"paper": 1, "throughput": 2}
 # A smoke run: tiny rollouts and one epoch, so that the suite finishes in seconds.
 QUICK_OVERRIDES: dict[str, Any] = {"n_steps": 64, "batch_size": 64, "n_epochs": 1}
 
@@ -74,15 +84,22 @@ def hyperparams_of(setting: str, quick: bool) -> tuple[int, dict[str, Any]]:
     return n_envs, params
 
 
-def time_ppo(client: Any, n_envs: int, params: dict[str, Any], rollouts: int) -> dict[str, float]:
+def time_ppo(client: Any, n_envs: int, params: dict[str, Any], rollouts: int, groups: int | None = None) -> dict[str, float]:
     """Train PPO for ``rollouts`` rollouts on a fresh RemoteVecEnv over ``client``; time it.
 
     :param client: a :class:`SimClient` or an :class:`InProcessClient`
+    :param groups: collect with the overlapped collector over this many groups (one
+        RemoteVecEnv each); ``None``: one RemoteVecEnv and SB3's own loop
     :return: ``{"fps", "rollout_fps"}``
     """
-    env = RemoteVecEnv(n_envs, client=client, obstacles=OBSTACLES, seed=0)
+    cls = algorithm_class("ppo")
+    if groups is None:
+        env = RemoteVecEnv(n_envs, client=client, obstacles=OBSTACLES, seed=0)
+    else:
+        cls = overlapped_class(cls)
+        env = split_groups(n_envs, groups, lambda share, offset: RemoteVecEnv(share, client=client, obstacles=OBSTACLES, seed=offset))
     try:
-        model = algorithm_class("ppo")("MlpPolicy", env, seed=0, device="cpu", verbose=0, **params)
+        model = cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **params)
         timer = RolloutTimer()
         model.learn(total_timesteps=rollouts * params["n_steps"] * n_envs, callback=timer)
         steps = model.num_timesteps
@@ -95,8 +112,9 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     """Run the ``train`` suite: each setting, remote and in-process in alternation.
 
     :param quick: tiny rollouts, one repeat (a smoke run, not for the report)
-    :return: one result per setting: ``{"setting", "n_envs", "hyperparams", "remote",
-        "in_process", "ratios"}`` (medians over repeats of ``fps`` and ``rollout_fps``)
+    :return: one result per setting: ``{"setting", "n_envs", "hyperparams", "groups", "remote",
+        "overlap", "in_process", "ratios", "overlap_ratios"}`` (medians over repeats of ``fps``
+        and ``rollout_fps``; ``ratios`` are remote over in-process, ``overlap_ratios`` overlap over in-process)
     """
     if "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(1)  # as covrl train does: the simulator needs the other core
@@ -109,22 +127,24 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         time_ppo(clients["in_process"], 1, hyperparams_of("paper", quick=True)[1], 1)  # warm torch up
         for setting in SETTINGS:
             n_envs, params = hyperparams_of(setting, quick)
-            runs: dict[str, list[dict[str, float]]] = {kind: [] for kind in clients}
+            kinds = {"remote": (clients["remote"], None), "overlap": (clients["remote"], OVERLAP_GROUPS[setting]),
+                     "in_process": (clients["in_process"], None)}  # fmt: skip
+            runs: dict[str, list[dict[str, float]]] = {kind: [] for kind in kinds}
             for _ in range(repeats):
-                for kind, client in clients.items():
-                    runs[kind].append(time_ppo(client, n_envs, params, rollouts))
+                for kind, (client, groups) in kinds.items():
+                    runs[kind].append(time_ppo(client, n_envs, params, rollouts, groups))
             result: dict[str, Any] = {
                 "setting": setting,
                 "n_envs": n_envs,
                 "timesteps": rollouts * params["n_steps"] * n_envs,
                 "torch_threads": torch.get_num_threads(),
                 "hyperparams": {k: v for k, v in params.items() if k != "policy_kwargs"},
+                "groups": OVERLAP_GROUPS[setting],
             }
             for kind, timings in runs.items():
                 result[kind] = {key: median([t[key] for t in timings]) for key in ("fps", "rollout_fps")}
                 result[kind]["repeats"] = len(timings)
-            result["ratios"] = {
-                key: result["remote"][key] / result["in_process"][key] for key in ("fps", "rollout_fps")
-            }
+            for name, kind in (("ratios", "remote"), ("overlap_ratios", "overlap")):
+                result[name] = {key: result[kind][key] / result["in_process"][key] for key in ("fps", "rollout_fps")}
             results.append(result)
     return results

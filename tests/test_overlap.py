@@ -18,7 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from protocol.client import SimClient
 from trainer.grouped_vec_env import GroupedVecEnv, split_groups
-from trainer.overlap import OverlappedRollouts, can_overlap, overlapped_class
+from trainer.overlap import OverlappedRollouts, can_overlap, overlap_groups, overlapped_class
 from trainer.vec_env import RemoteVecEnv
 
 BUFFER_FIELDS = ("observations", "actions", "rewards", "episode_starts", "values", "log_probs", "returns", "advantages")
@@ -151,3 +151,12 @@ def test_bad_groupings_are_refused_with_what_to_do(sim_server):
         overlapped_class(dict)
     assert issubclass(overlapped_class(PPO), OverlappedRollouts)
     assert overlapped_class(overlapped_class(A2C)) is overlapped_class(A2C)
+
+
+def test_overlap_groups_split_only_where_every_group_reaches_every_simulator():
+    assert overlap_groups(1) == 1  # one environment: only the bookkeeping overlaps
+    assert overlap_groups(16) == 2
+    assert overlap_groups(3, n_simulators=2) == 1  # a group of 1 cannot span two simulators
+    assert overlap_groups(4, n_simulators=2) == 2
+    with pytest.raises(ValueError, match=r"1 environment\(s\) cannot be spread over 2 simulator\(s\)"):
+        overlap_groups(1, n_simulators=2)

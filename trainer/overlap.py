@@ -278,3 +278,20 @@ def overlapped_class(cls: type) -> type:
     except KeyError:
         names = ", ".join(c.__name__ for c in _OVERLAPPED)
         raise ValueError(f"no overlapped rollouts for {cls.__name__}: only {names} have them") from None
+
+
+def overlap_groups(n_envs: int, n_simulators: int = 1) -> int:
+    """
+    How many groups ``covrl train`` splits its environments into for overlapped rollouts.
+
+    Two when every group can have an environment on every simulator (the policy then acts for
+    one group while the simulators step the other); otherwise one, where only the bookkeeping
+    of a step overlaps with the next step.
+
+    :param n_envs: environments of the run.
+    :param n_simulators: simulators the environments are spread over (each group spans all of them).
+    :raises ValueError: when there are fewer environments than simulators.
+    """
+    if n_simulators < 1 or n_envs < n_simulators:
+        raise ValueError(f"{n_envs} environment(s) cannot be spread over {n_simulators} simulator(s)")
+    return 2 if n_envs >= 2 * n_simulators else 1
