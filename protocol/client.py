@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from protocol import keys
+from protocol import keys, suspension
 from protocol.codec import decode, decode_map, encode
 from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
 from protocol.spaces import validate_space
@@ -51,6 +51,9 @@ CREATE_TIMEOUT = 10.0
 # After a query ends with no reply at all, how long to wait for the liveliness DELETE that
 # tells a dead simulator from a silent one (the DELETE trails a crash by a few milliseconds).
 _LOST_GRACE = 0.5
+# A suspension of this process that ended up to this long before the simulator's token
+# disappeared explains the loss (Zenoh notices expired links within about a second of resuming).
+_SUSPENSION_WINDOW = 5.0
 
 
 def discover_simulators(zsession: zenoh.Session, timeout: float = 1.0) -> list[str]:
@@ -130,6 +133,8 @@ class SimClient:
         self._seen_changed = threading.Condition()
         self._queriers: dict[str, zenoh.Querier] = {}
         self._sim_zid: str | None = None  # the Zenoh session that answered hello
+        self._lost_at: float | None = None  # monotonic time the simulator's token disappeared
+        suspension.watch()  # started now, so that a later suspension is noticed
         self.refused_replies = 0
         self._sessions: dict[str, RemoteSession] = {}
         self._token = self._watcher = None
@@ -162,6 +167,7 @@ class SimClient:
                 if sim in self._seen:
                     self._seen.remove(sim)
                 if sim == self.sim_id:
+                    self._lost_at = time.monotonic()
                     self._lost.set()
             self._seen_changed.notify_all()
 
@@ -236,6 +242,16 @@ class SimClient:
         return self._lost.is_set()
 
     def _lost_error(self) -> SimulatorLost:
+        """The error of a lost simulator; it says so when this process had been suspended instead."""
+        since_loss = time.monotonic() - self._lost_at if self._lost_at is not None else 0.0
+        suspended = suspension.watch().suspended_within(since_loss + _SUSPENSION_WINDOW)
+        if suspended is not None:
+            return SimulatorLost(
+                f"lost simulator {self.sim_id!r}, most likely because this process did not run for "
+                f"{suspended:.0f} s (stopped with SIGSTOP or Ctrl-Z, paused in a debugger, or starved), "
+                "longer than Zenoh's lease: its links expired and the simulator freed this client's "
+                "sessions. The simulator itself may well be running: open a new SimClient"
+            )
         return SimulatorLost(
             f"simulator {self.sim_id!r} is gone: its liveliness token {keys.sim_token(self.sim_id)} "
             "disappeared (it stopped, crashed, or the network to it failed) and its sessions are "
@@ -274,15 +290,23 @@ class SimClient:
         :raises ForkedProcessError: in a process forked from the one that opened this client
             (Zenoh would hang there): use the ``spawn`` start method
         """
+        return self.send_request(op, payload, timeout).result()
+
+    def send_request(self, op: str, payload: dict[str, Any], timeout: float | None = None) -> PendingReply:
+        """Send one raw request and return at once; :meth:`PendingReply.result` waits for the reply.
+
+        The same request as :meth:`request` (which is ``send_request(...).result()``), for callers
+        that work while the simulator answers (the overlapped rollouts of ``trainer.overlap``).
+
+        :raises SimulatorLost: when the simulator's token is already gone
+        :raises ForkedProcessError: in a process forked after this client was opened
+        """
         check_not_forked()
         if self._lost.is_set():
             raise self._lost_error()
         if self._closed:
             raise ProtocolError("bad_request", "this SimClient is closed; open a new one")
-        replies = self._send(op, encode(payload), timeout)
-        while (reply := _next_reply(replies, self.spin)) is not None and not self._from_simulator(reply, op):
-            pass
-        return self._interpret(op, reply, timeout)
+        return PendingReply(self, op, self._send(op, encode(payload), timeout), timeout)
 
     def _send(self, op: str, data: bytes, timeout: float | None) -> Any:
         """Send the query of ``op``; return Zenoh's handler of its replies."""
@@ -431,6 +455,26 @@ def _replier(reply: zenoh.Reply) -> str | None:
     return None if replier is None else str(replier.zid)
 
 
+class PendingReply:
+    """A request sent by :meth:`SimClient.send_request` whose reply has not been read yet.
+
+    :param client: the client that sent it
+    :param op: the operation
+    :param replies: Zenoh's handler of the query's replies
+    :param timeout: the request's timeout (None: the client's)
+    """
+
+    def __init__(self, client: SimClient, op: str, replies: Any, timeout: float | None) -> None:
+        self.client, self.op, self._replies, self._timeout = client, op, replies, timeout
+
+    def result(self) -> dict:
+        """Wait for the reply and return its decoded map (errors as :meth:`SimClient.request` raises them)."""
+        client = self.client
+        while (reply := _next_reply(self._replies, client.spin)) is not None and not client._from_simulator(reply, self.op):
+            pass
+        return client._interpret(self.op, reply, self._timeout)
+
+
 class RemoteSession:
     """A session opened on a simulator by :meth:`SimClient.create`.
 
@@ -492,9 +536,16 @@ class RemoteSession:
             ``final``, ``reset``
         :raises ProtocolError: ``wrong_action_count``, ``invalid_action``, ``needs_reset``, ...
         """
+        return self.step_send(actions).result()
+
+    def step_send(self, actions: np.ndarray) -> PendingReply:
+        """Send a step request and return at once; its ``result()`` is :meth:`step`'s reply.
+
+        :param actions: one integer action per environment, shape ``(num_envs,)``
+        """
         request = self._step_request
         request["actions"] = actions if isinstance(actions, np.ndarray) else np.asarray(actions)
-        return self.client.request("step", request)
+        return self.client.send_request("step", request)
 
     def close(self) -> None:
         """Close the session on the simulator. Safe to call more than once."""

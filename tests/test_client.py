@@ -6,14 +6,17 @@ unreachable error, and lost detection when the simulator process dies.
 
 from __future__ import annotations
 
+import json
 import signal
+import subprocess
+import sys
 import time
 from typing import Callable
 
 import numpy as np
 import pytest
 
-from conftest import SimProcess, free_port, unique_id
+from conftest import REPO_ROOT, SimProcess, free_port, unique_id
 from protocol.client import RemoteSession, SimClient, discover_simulators
 from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
 from protocol.transport import open_zenoh
@@ -297,3 +300,51 @@ def _answers(client: SimClient) -> bool:
         return True
     except RequestTimeout:
         return False
+
+
+SUSPENDED_CLIENT = """
+import sys, time
+import numpy as np
+from protocol.client import SimClient
+from protocol.errors import SimulatorLost
+
+client = SimClient(sys.argv[1], sim_id=sys.argv[2])
+session = client.create()
+session.reset()
+print("ready", flush=True)
+deadline = time.monotonic() + 60
+while not client.lost and time.monotonic() < deadline:
+    time.sleep(0.05)
+try:
+    session.step(np.zeros(1, dtype=np.int64))
+except SimulatorLost as exc:
+    print("lost:", exc.message, flush=True)
+client.close()
+"""
+
+
+def test_a_client_suspended_past_the_lease_says_so_rather_than_blaming_the_simulator(start_sim_server, tmp_path):
+    """The issue: a trainer stopped and continued (SIGSTOP/SIGCONT) reported that its simulator stopped."""
+    lease = tmp_path / "lease.json5"
+    lease.write_text(json.dumps({"transport": {"link": {"tx": {"lease": 1000}}}}))
+    sim = start_sim_server("--zenoh-config", str(lease))
+    script = tmp_path / "suspended_client.py"
+    script.write_text(SUSPENDED_CLIENT)
+    child = subprocess.Popen([sys.executable, str(script), sim.endpoint, sim.sim_id], cwd=REPO_ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             env={"PYTHONPATH": str(REPO_ROOT), "PATH": ""})
+    try:
+        assert child.stdout.readline().strip() == "ready", child.stderr.read()
+        child.send_signal(signal.SIGSTOP)
+        time.sleep(4.0)  # four times the simulator's lease
+        child.send_signal(signal.SIGCONT)
+        out, err = child.communicate(timeout=90)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    assert "lost:" in out, out + err
+    assert "did not run for" in out and "SIGSTOP" in out and "may well be running" in out, out
+    # The simulator was fine all along.
+    with SimClient(sim.endpoint, sim_id=sim.sim_id) as other:
+        assert other.status()["simulator"]["id"] == sim.sim_id

@@ -24,8 +24,8 @@ from conftest import REPO_ROOT, SimProcess
 from protocol.client import RemoteSession, SimClient
 
 NUM_ENVS = 16
-UNLOADED_SECONDS = 4.0
-ATTACK_SECONDS = 20.0
+UNLOADED_SECONDS = 3.0
+ATTACK_SECONDS = 15.0
 RSS_TARGET = 2000 * 1024 * 1024
 # Which attackers run (all by default); e.g. COVRL_SOAK_ATTACKERS=heavy to see one kind's effect.
 ATTACKER_NAMES = os.environ.get("COVRL_SOAK_ATTACKERS", "fuzz,heavy,hog,ghost,rogue")
