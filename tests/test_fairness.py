@@ -82,29 +82,31 @@ def test_a_heavy_session_does_not_freeze_light_ones(sim_server: tuple[str, str])
         big = create(heavy, **settings).value["session"]
         small = create(light, num_envs=4).value["session"]
         assert light.request("reset", {"client": light.client_id, "session": small, "seed": 0, "index": None}).ok
-        in_flight = threading.Event()
+        # Odd while a heavy reset is in flight; each reset adds 2 (its start and its end).
+        phase = [0]
         done = threading.Event()
-        light_steps_during_heavy = 0
+        light_steps_within_one_reset = 0
 
         def reset_heavily() -> None:
             for _ in range(3):
-                in_flight.set()
+                phase[0] += 1
                 assert heavy.request("reset", {"client": heavy.client_id, "session": big, "seed": None, "index": None}).ok
-                in_flight.clear()
+                phase[0] += 1
             done.set()
 
         worker = threading.Thread(target=reset_heavily)
         worker.start()
         while not done.is_set():
-            was_in_flight = in_flight.is_set()
+            before = phase[0]
             reply = steps(light, small, 4)
-            assert reply.ok or reply.code == "needs_reset", reply.value
-            if reply.code == "needs_reset":
-                light.request("reset", {"client": light.client_id, "session": small, "seed": None, "index": None})
-            if was_in_flight and in_flight.is_set():
-                light_steps_during_heavy += 1
+            assert reply.ok, reply.value
+            if before % 2 == 1 and phase[0] == before:  # started and answered within one heavy reset
+                light_steps_within_one_reset += 1
         worker.join()
-        assert light_steps_during_heavy > 0, "no light step was answered while a heavy reset ran"
+        # A heavy reset takes 0.3-1 s here, a light step a few ms. The simulator that served
+        # everything inline answered about 2 light steps per heavy reset (5 in 3 resets); now
+        # they run as if alone (hundreds). At least 10 per reset leaves room for a loaded machine.
+        assert light_steps_within_one_reset >= 30, f"{light_steps_within_one_reset} light steps during 3 heavy resets"
 
 
 def test_one_client_cannot_take_every_session(start_sim_server):
