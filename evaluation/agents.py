@@ -2,8 +2,14 @@
 
 Every agent sees only what a policy sees — the observations and the ``info`` position of each
 step reply — and answers with one action per environment, so every row of an evaluation is
-measured through the same protocol. The evaluation loop (:mod:`evaluation.runner`) calls
+measured through the same protocol. Every agent asks the simulator only for the ``paper``
+observation (or a preset of the simulator's own that a policy was trained on): a policy on the
+``egocentric`` observation has it built from the paper's by its robots' memories
+(:class:`trainer.memory.RobotMemory`), and so have the action masks, so any simulator that
+implements PROTOCOL.md runs every agent. The evaluation loop (:mod:`evaluation.runner`) calls
 
+0. :meth:`Agent.check_session` once the session is created (``covrl eval`` does), to refuse a
+   session whose spaces do not fit the agent in one clear line;
 1. :meth:`Agent.start` once, with the settings the simulator echoed for the session;
 2. :meth:`Agent.begin` whenever episodes that count start (the first reset, and autoresets);
 3. :meth:`Agent.act` once per step, with the whole batch;
@@ -46,6 +52,9 @@ class Agent:
         """Settings this agent needs in the session (merged into ``create``'s settings)."""
         wanted = {"observation": self.observation, "reward": self.reward, "initial_coverage": self.initial_coverage}
         return {key: value for key, value in wanted.items() if value is not None}
+
+    def check_session(self, session: Any) -> None:
+        """Called with the session created for this agent; raises ``ValueError`` when the agent cannot play in it."""
 
     def start(self, settings: dict[str, Any], num_envs: int) -> None:
         """Called once per session with the settings in force (``create``'s reply)."""
@@ -139,6 +148,12 @@ class PlannerAgent(Agent):
 class PolicyAgent(Agent):
     """A trained SB3 policy, queried on the whole batch at once (``model.predict``).
 
+    The session gives the ``paper`` observation whenever the policy's own is computed
+    agent-side (``egocentric``): the agent keeps a :class:`~trainer.memory.RobotMemory` of each
+    robot and feeds the policy what it builds, and a masked policy (sb3-contrib's
+    ``MaskablePPO``) the memory's action masks (the same as the simulator's ``action_mask``,
+    which a simulator need not send).
+
     :param model: an SB3 model (anything with ``predict(obs, deterministic=...)``).
     :param env_settings: the environment settings it was trained with (``settings["env"]`` of
         :func:`trainer.checkpoints.load_policy`); its observation and reward presets and its
@@ -152,9 +167,15 @@ class PolicyAgent(Agent):
     def __init__(
         self, model: Any, env_settings: dict[str, Any], name: str, deterministic: bool = False, seed: int | None = 0
     ) -> None:
+        from trainer.memory import AGENT_SIDE_OBSERVATIONS
+
         super().__init__(name)
         self.model = model
-        self.observation = env_settings.get("observation", "paper")
+        #: the observation the policy was trained on; the session is asked for ``observation``.
+        self.policy_observation = str(env_settings.get("observation", "paper"))
+        self._agent_side = self.policy_observation in ("paper", *AGENT_SIDE_OBSERVATIONS)
+        self.observation = "paper" if self._agent_side else self.policy_observation
+        self.trained_grid = (int(env_settings.get("width", 9)), int(env_settings.get("height", 9)))
         self.reward = env_settings.get("reward", "paper")
         self.initial_coverage = env_settings.get("initial_coverage", "start")
         self.deterministic = deterministic
@@ -163,31 +184,92 @@ class PolicyAgent(Agent):
         self._masked = "action_masks" in _parameters(model.predict)  # sb3-contrib's MaskablePPO
         self._state: Any = None
         self._starts = np.zeros(0, dtype=bool)
+        self.memory: Any = None  # a trainer.memory.RobotMemory of the session's robots, when agent-side
+        self._fresh = self._retired = np.zeros(0, dtype=bool)
+        self._last = np.zeros(0, dtype=np.int64)
+
+    def check_session(self, session: Any) -> None:
+        """Refuse, in one line, a session whose observation or action space does not fit the policy.
+
+        :raises ValueError: naming both shapes and the grid the policy was trained on.
+        """
+        from trainer.memory import RobotMemory
+        from trainer.spaces import to_gym_space
+
+        settings = session.settings
+        width, height = int(settings.get("width", 9)), int(settings.get("height", 9))
+        given = to_gym_space(session.observation_space)
+        if self._agent_side:
+            if getattr(given, "shape", None) != (11,):
+                raise ValueError(
+                    f"the simulator's 'paper' observation has shape {getattr(given, 'shape', given)}, "
+                    "not (11,) as PROTOCOL.md section 7 defines it"
+                )
+            given = RobotMemory(1, width, height).observation_space(self.policy_observation)
+        wanted = self.model.observation_space
+        if getattr(given, "shape", None) != getattr(wanted, "shape", None):
+            trained = "x".join(map(str, self.trained_grid))
+            raise ValueError(
+                f"the policy takes {self.policy_observation} observations of shape {wanted.shape} "
+                f"(a {trained} grid), this {width}x{height} session gives {given.shape}; evaluate it on "
+                f"{trained} scenarios"
+            )
+        actions = to_gym_space(session.action_space)
+        if actions != self.model.action_space:
+            raise ValueError(f"the policy acts in {self.model.action_space}, the simulator's actions are {actions}")
 
     def start(self, settings: dict[str, Any], num_envs: int) -> None:
-        """Reset the recurrent state (if the policy has one) and seed the sampling."""
+        """Reset the recurrent state (if the policy has one), seed the sampling, and give the robots blank memories."""
         if self.seed is not None:
             import torch
 
             torch.manual_seed(self.seed)
         self._state = None
         self._starts = np.ones(num_envs, dtype=bool)
+        self.memory = None
+        if self._agent_side:
+            from trainer.memory import RobotMemory
+
+            width, height = int(settings.get("width", 9)), int(settings.get("height", 9))
+            self.memory = RobotMemory(num_envs, width, height, str(settings.get("initial_coverage", "start")))
+        self._fresh = np.zeros(num_envs, dtype=bool)
+        self._retired = np.zeros(num_envs, dtype=bool)
+        self._last = np.zeros(num_envs, dtype=np.int64)
 
     def begin(self, index: np.ndarray, obs: np.ndarray, info: dict[str, Any]) -> None:
-        """Mark episode starts (recurrent policies clear their memory there)."""
+        """Mark episode starts (recurrent policies clear their memory there); the robots' memories start afresh."""
         self._starts[index] = True
+        if self.memory is not None:
+            self.memory.reset(obs, index)
+            self._fresh[index] = True
+            self._retired[index] = False
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        """``model.predict`` on the batch."""
+        """Record the last step in the robots' memories (episodes that just began already are), then ``model.predict`` on the batch."""
         kwargs: dict[str, Any] = {"deterministic": self.deterministic}
-        if self._masked and "action_mask" in info:
+        if self.memory is not None:
+            # Retired robots keep the memory of their last counted episode: their moves do not count.
+            going = np.flatnonzero(~self._fresh & ~self._retired)
+            self.memory.step(self._last[going], obs[going], going)
+            self._fresh[:] = False
+            if self.policy_observation != "paper":
+                obs = self.memory.egocentric()
+            if self._masked:
+                kwargs["action_masks"] = self.memory.action_mask()
+        elif self._masked and "action_mask" in info:
             kwargs["action_masks"] = np.array(info["action_mask"], dtype=bool)  # decoded arrays are read-only
         if self._recurrent:
             actions, self._state = self.model.predict(obs, state=self._state, episode_start=self._starts, **kwargs)
         else:
             actions, _ = self.model.predict(obs, **kwargs)
         self._starts[:] = False
-        return np.asarray(actions, dtype=np.int64).reshape(-1)
+        self._last = np.asarray(actions, dtype=np.int64).reshape(-1)
+        return self._last
+
+    def retire(self, index: np.ndarray) -> None:
+        """Environments ``index`` play nothing that counts: their memories are no longer updated."""
+        if self.memory is not None:
+            self._retired[index] = True
 
 
 def _parameters(function: Callable) -> tuple[str, ...]:

@@ -3,7 +3,10 @@
 Every agent plays one episode per scenario through a simulator (a local simulator process
 unless ``--connect`` names one), and the results are printed as a table in the paper's columns
 (see :mod:`evaluation.metrics` for the definitions), optionally with one CSV row and one
-trajectory line per episode.
+trajectory line per episode. Agents ask only for what the simulator offers in its ``hello``
+(the ``paper`` observation will do for every built-in agent and shipped model), and an agent
+that cannot play on this simulator (a preset it lacks, spaces that do not fit the policy) gets
+an error line of its own while the other rows are evaluated.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -18,7 +22,7 @@ from evaluation.agents import AGENTS, Agent, PolicyAgent, make_agent
 from evaluation.episodes import write_trajectories
 from evaluation.metrics import episode_metrics, summarize
 from evaluation.report import format_table, write_csv
-from evaluation.runner import Evaluation, evaluate
+from evaluation.runner import Evaluation, SessionLike, evaluate
 from sim_server.layouts import Scenario, read_scenarios
 
 
@@ -61,7 +65,8 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
 def run_eval(args: argparse.Namespace) -> int:
     """``covrl eval``: print the table; write the CSV and trajectories when asked.
 
-    :return: 0 on success, 2 on bad arguments or files, 1 when the simulator fails.
+    :return: 0 on success, 2 on bad arguments or files, 1 when the simulator fails or an agent
+        could not be evaluated (the other rows are printed).
     """
     from protocol.errors import ProtocolError
 
@@ -83,24 +88,30 @@ def run_eval(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         return _usage(str(exc))
     try:
-        evaluations = run_agents(
+        results = run_agent_rows(
             agents, scenarios, args.connect, args.sim, args.zenoh_config, args.num_envs, args.max_steps
         )
     except (ProtocolError, RuntimeError) as exc:
         print(f"covrl eval: {exc}", file=sys.stderr)
         return 1
-    rows, summaries = [], []
-    for evaluation in evaluations:
-        metrics = [episode_metrics(e, scenarios[e.scenario]) for e in evaluation.episodes]
-        rows.extend(zip(evaluation.episodes, metrics))
-        summaries.append(summarize(evaluation.agent, metrics))
+    rows, summaries, failed = [], [], []
+    for result in results:
+        if isinstance(result, AgentFailure):
+            failed.append(result)
+            continue
+        metrics = [episode_metrics(e, scenarios[e.scenario]) for e in result.episodes]
+        rows.extend(zip(result.episodes, metrics))
+        summaries.append(summarize(result.agent, metrics))
     print(f"{args.scenarios}: {len(scenarios)} scenarios, one episode each, max {args.max_steps} steps")
-    print(format_table(summaries))
+    if summaries:
+        print(format_table(summaries))
+    for failure in failed:  # the rows that could not be evaluated, one line each
+        print(f"covrl eval: {failure.agent}: not evaluated: {failure.message}", file=sys.stderr)
     if args.csv:
         write_csv(args.csv, rows)
     if args.trajectories:
         write_trajectories(args.trajectories, [episode for episode, _ in rows])
-    return 0
+    return 1 if failed else 0
 
 
 def _usage(message: str) -> int:
@@ -134,6 +145,20 @@ def load_model_agent(
     return PolicyAgent(model, settings.get("env", {}), name=name or str(path), deterministic=deterministic, seed=seed)
 
 
+@dataclass
+class AgentFailure:
+    """An agent that could not be evaluated on this simulator (its row is an error).
+
+    :param agent: the agent's row label.
+    :param message: why, in one line.
+    :param error: the exception behind it.
+    """
+
+    agent: str
+    message: str
+    error: BaseException | None = None
+
+
 def run_agents(
     agents: list[Agent],
     scenarios: list[Scenario],
@@ -146,8 +171,37 @@ def run_agents(
     """Evaluate each agent in its own session on one simulator (a local process unless ``connect``).
 
     :return: one :class:`Evaluation` per agent, in order.
+    :raises ProtocolError, ValueError, RuntimeError: the error of the first agent that could not be
+        evaluated (see :func:`run_agent_rows`).
+    """
+    results = run_agent_rows(agents, scenarios, connect, sim_id, zenoh_config, num_envs, max_steps)
+    for result in results:
+        if isinstance(result, AgentFailure):
+            raise result.error or ValueError(f"{result.agent}: {result.message}")
+    return results  # type: ignore[return-value]
+
+
+def run_agent_rows(
+    agents: list[Agent],
+    scenarios: list[Scenario],
+    connect: list[str] | None = None,
+    sim_id: str | None = None,
+    zenoh_config: str | None = None,
+    num_envs: int = 64,
+    max_steps: int = 500,
+) -> list[Evaluation | AgentFailure]:
+    """Evaluate each agent in its own session on one simulator (a local process unless ``connect``).
+
+    An agent the simulator cannot serve (a preset missing from its ``hello``, settings it
+    refuses, spaces that do not fit the policy, a simulator that breaks the scenario order)
+    becomes an :class:`AgentFailure` and the next agent is evaluated; a simulator that is lost
+    or unreachable ends the whole evaluation.
+
+    :return: one :class:`Evaluation` or :class:`AgentFailure` per agent, in order.
+    :raises ProtocolError: when the simulator is unreachable or lost.
     """
     from protocol.client import SimClient
+    from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
 
     with ExitStack() as stack:
         if not connect:
@@ -158,13 +212,39 @@ def run_agents(
         client = stack.enter_context(SimClient(connect, sim_id=sim_id, zenoh_config=zenoh_config))
         limit = int(client.hello.get("limits", {}).get("max_envs_per_session", num_envs))
         num_envs = min(num_envs, limit)
-        evaluations = []
+        results: list[Evaluation | AgentFailure] = []
         for agent in agents:
             progress = _progress(agent.name, len(scenarios))
-            evaluations.append(evaluate(lambda s: client.create(**s), agent, scenarios, num_envs, max_steps, progress))
-            if progress is not None:
-                sys.stderr.write("\n")
-        return evaluations
+            try:
+                results.append(evaluate(_opener(client, agent), agent, scenarios, num_envs, max_steps, progress))
+            except (SimulatorLost, SimulatorUnreachable, RequestTimeout):
+                raise
+            except ProtocolError as exc:
+                results.append(AgentFailure(agent.name, f"{exc.message} ({exc.code})", exc))
+            except (ValueError, RuntimeError) as exc:
+                results.append(AgentFailure(agent.name, str(exc), exc))
+            finally:
+                if progress is not None:
+                    sys.stderr.write("\n")
+        return results
+
+
+def _opener(client: Any, agent: Agent) -> Callable[[dict[str, Any]], SessionLike]:
+    """``open_session`` for :func:`~evaluation.runner.evaluate`: check the presets against ``hello``,
+    create the session, and let the agent refuse it (closing it then)."""
+    from trainer.memory import check_presets
+
+    def open_session(settings: dict[str, Any]) -> SessionLike:
+        check_presets(client, settings)
+        session = client.create(**settings)
+        try:
+            agent.check_session(session)
+        except BaseException:
+            session.close()
+            raise
+        return session
+
+    return open_session
 
 
 def _progress(name: str, total: int) -> Callable[[int], None] | None:

@@ -24,6 +24,17 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _grid_size(text: str) -> int:
+    """A grid side in cells, 2..64 (PROTOCOL.md 4.2)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 2 <= value <= 64:
+        raise argparse.ArgumentTypeError(f"expected a grid size in cells, 2..64, got {text!r}")
+    return value
+
+
 def _obstacles(text: str) -> int | list[int]:
     """``K`` or ``LOW-HIGH`` (a count drawn per layout, protocol 1.1)."""
     try:
@@ -63,8 +74,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="total environment steps (default: 500000 without obstacles, 40000000 with)")
     parser.add_argument("--n-envs", type=_positive_int, metavar="N",
                         help="environments stepped together (default: one per simulator)")
-    parser.add_argument("--connect", metavar="ENDPOINT",
-                        help="Zenoh endpoint of a running simulator, e.g. tcp/127.0.0.1:7447 (default: start one)")
+    parser.add_argument("--connect", metavar="ENDPOINT", action="append",
+                        help="Zenoh endpoint of a running simulator, e.g. tcp/127.0.0.1:7447 (default: start one); "
+                        "repeat it to reach several endpoints in one Zenoh session")
+    parser.add_argument("--width", type=_grid_size, metavar="W", help="grid width in cells (default 9, the paper's)")
+    parser.add_argument("--height", type=_grid_size, metavar="H", help="grid height in cells (default 9)")
     parser.add_argument("--sim", metavar="ID", action="append",
                         help="id of the simulator to use (default: the first one found); repeat it to "
                         "split the environments over several")
@@ -81,7 +95,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="hyperparameter override, e.g. --set n_steps=256 ent_coef=0.01")
     parser.add_argument("--save-every", type=_positive_int, metavar="N",
                         help="steps between periodic checkpoints (default: a twentieth of --steps)")
-    parser.add_argument("--observation", metavar="NAME", help="observation preset of the simulator (default paper)")
+    parser.add_argument("--observation", metavar="NAME",
+                        help="observation: paper (the default) or egocentric (computed by the trainer from the "
+                        "simulator's paper observation, so any simulator serves it), or another preset of the simulator")
     parser.add_argument("--reconnect", action="store_true",
                         help="when the simulator is lost, save a checkpoint, wait for one at the same endpoint "
                         "(same --sim; a new local one without --connect) and continue training")
@@ -122,7 +138,10 @@ def _register_imitate(subparsers: argparse._SubParsersAction) -> None:
                         help="YAML MaskablePPO hyperparameters: the network, and the PPO phase of a later --resume")
     parser.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                         help="hyperparameter override, e.g. --set policy_kwargs.net_arch=[512,512]")
-    parser.add_argument("--connect", metavar="ENDPOINT", help="Zenoh endpoint of a running simulator (default: start one)")
+    parser.add_argument("--connect", metavar="ENDPOINT", action="append",
+                        help="Zenoh endpoint of a running simulator (default: start one); repeatable")
+    parser.add_argument("--width", type=_grid_size, default=9, metavar="W", help="grid width in cells (default %(default)s)")
+    parser.add_argument("--height", type=_grid_size, default=9, metavar="H", help="grid height in cells (default %(default)s)")
     parser.add_argument("--sim", metavar="ID", action="append", help="id of the simulator to use (repeatable)")
     parser.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 configuration to reach --connect")
     parser.add_argument("--seed", type=int, metavar="S", help="seed of the layouts and the network (default: random)")
@@ -166,6 +185,8 @@ def imitate_main(args: argparse.Namespace) -> int:
             seed=args.seed,
             out=args.out,
             init=args.init,
+            width=args.width,
+            height=args.height,
             sample=args.sample,
         ),
     )
@@ -231,6 +252,8 @@ def main(args: argparse.Namespace) -> int:
             overrides=args.overrides,
             save_every=args.save_every,
             observation=args.observation,
+            width=args.width,
+            height=args.height,
             reconnect=args.reconnect,
             reconnect_timeout=args.reconnect_timeout,
         ),

@@ -2,7 +2,8 @@
 
 The student is the very policy ``covrl train --algo maskable_ppo`` trains (SB3's
 ``MaskablePPO`` with its ``MlpPolicy``), on the ``egocentric`` observation, stepping remote
-simulators through :class:`~trainer.vec_env.RemoteVecEnv` like any training run. The teacher
+simulators through :class:`~trainer.vec_env.RemoteVecEnv` like any training run (the simulators
+give the paper's observation; the robot's memory, :mod:`trainer.memory`, adds the rest). The teacher
 is the project's ``rollout`` planner (:class:`evaluation.planner.RolloutPlanner`), and it sees
 exactly what the student sees: its map is read back out of the student's observation
 (:func:`sim_server.observations.egocentric_memory`), so the student can, in principle, imitate
@@ -48,7 +49,15 @@ from sim_server.observations import egocentric_memory
 from trainer.checkpoints import read_settings, save_checkpoint
 from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
 from trainer.remote_env import Obstacles, env_settings
-from trainer.train import TrainingStopped, UsageError, default_run_dir, open_simulators
+from trainer.train import (
+    Endpoints,
+    TrainingStopped,
+    UsageError,
+    check_not_env_settings,
+    default_run_dir,
+    load_on,
+    open_simulators,
+)
 
 
 TEACHERS = ("rollout", "privileged")
@@ -126,13 +135,15 @@ def run_imitation(
     learning_rate: float = 1e-3,
     config: str | Path | None = None,
     overrides: list[str] | tuple[str, ...] = (),
-    connect: str | None = None,
+    connect: Endpoints = None,
     sim_id: str | list[str] | None = None,
     zenoh_config: str | None = None,
     seed: int | None = None,
     out: str | Path | None = None,
     init: str | Path | None = None,
     sample: bool = False,
+    width: int = 9,
+    height: int = 9,
     verbose: int = 1,
 ) -> ImitationResult:
     """
@@ -150,7 +161,9 @@ def run_imitation(
     :param learning_rate: Adam's step size for the fit.
     :param config: YAML hyperparameters of MaskablePPO (network, and the PPO phase that may follow).
     :param overrides: ``key=value`` hyperparameter overrides, applied after ``config``.
-    :param connect: Zenoh endpoint of a running simulator (``None``: start a local one).
+    :param connect: Zenoh endpoint(s) of a running simulator (``None``: start a local one). Any
+        simulator with the ``paper`` observation will do: the egocentric observation and the
+        action masks are computed on this side (:mod:`trainer.memory`).
     :param sim_id: the simulator(s) to use.
     :param zenoh_config: Zenoh JSON5 configuration file.
     :param seed: seed of the layouts and the network (``None``: random).
@@ -160,6 +173,8 @@ def run_imitation(
         the student, the step count continuing from the checkpoint's.
     :param sample: the student plays moves drawn from its policy (as ``covrl eval`` does by
         default) instead of its most likely ones.
+    :param width: grid width in cells.
+    :param height: grid height in cells.
     :param verbose: 1 prints one line per round, 0 nothing.
     :raises UsageError: invalid arguments, or an ``out`` that already holds a run.
     """
@@ -172,7 +187,10 @@ def run_imitation(
     if steps < rounds * n_envs:
         raise UsageError(f"--steps {steps} is less than one step per environment and round ({rounds} x {n_envs})")
     obstacles = list(obstacles) if isinstance(obstacles, (list, tuple)) else obstacles
-    env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation="egocentric")
+    if not (2 <= width <= 64 and 2 <= height <= 64):
+        raise UsageError(f"--width {width} --height {height}: grid sides must be 2..64 cells")
+    check_not_env_settings(overrides)
+    env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation="egocentric", width=width, height=height)
     start_from: dict[str, Any] = {}
     if init is not None:
         if config is not None or overrides:
@@ -218,7 +236,7 @@ def run_imitation(
         settings["simulators"] = [client.hello.get("simulator", {}) for client in sims.clients]
         cls = algorithm_class("maskable_ppo")
         if init is not None:
-            model = cls.load(init, env=env, device="cpu")
+            model = load_on(cls, init, env, device="cpu")
         else:
             model = cls("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **model_kwargs(hyperparams))
         # Step counts go on from the checkpoint's: covrl train --resume continues from here.

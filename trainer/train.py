@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import VecEnv
 
 from protocol.client import SimClient, discover_simulators
 from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost
@@ -45,8 +46,11 @@ from covrl.files import write_atomic
 from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint
 from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
 from trainer.local_sim import LocalSimulator, SimulatorStartError
+from trainer.memory import AGENT_SIDE_OBSERVATIONS, simulator_settings
 from trainer.remote_env import env_settings
-from trainer.vec_env import RemoteVecEnv
+from trainer.vec_env import RemoteVecEnv, RobotMemoryVecEnv
+
+Endpoints = str | list[str] | None  # one Zenoh endpoint, several (one Zenoh session), or None
 
 
 class UsageError(ValueError):
@@ -118,11 +122,26 @@ def default_run_dir(algo: str, obstacles: int | list[int], base: str | Path = "r
     return path
 
 
+def endpoint_list(connect: Endpoints) -> list[str] | None:
+    """
+    :return: ``connect`` as a list of endpoints, or None when it names none.
+    """
+    if connect is None:
+        return None
+    endpoints = [connect] if isinstance(connect, str) else [str(endpoint) for endpoint in connect]
+    return endpoints or None
+
+
+def shown(endpoints: Endpoints) -> str:
+    """:return: the endpoints, comma-separated, for messages."""
+    return ", ".join(endpoint_list(endpoints) or [])
+
+
 def resume_command(
     checkpoint: Path,
     steps: int,
     n_envs: int,
-    connect: str | None,
+    connect: Endpoints,
     sim_ids: list[str],
     all_sims: bool,
     zenoh_config: str | None,
@@ -133,8 +152,8 @@ def resume_command(
     :return: the shell command that resumes training from ``checkpoint`` with the same options.
     """
     parts = ["covrl", "train", "--resume", str(checkpoint), "--steps", str(steps), "--n-envs", str(n_envs)]
-    if connect is not None:
-        parts += ["--connect", connect]
+    for endpoint in endpoint_list(connect) or []:
+        parts += ["--connect", endpoint]
     if zenoh_config is not None:
         parts += ["--zenoh-config", str(zenoh_config)]
     if connect is not None or zenoh_config is not None:
@@ -149,16 +168,16 @@ def resume_command(
     return shlex.join(parts)
 
 
-def find_simulators(endpoint: str | None, zenoh_config: str | None = None, timeout: float = 5.0) -> list[str]:
+def find_simulators(endpoint: Endpoints, zenoh_config: str | None = None, timeout: float = 5.0) -> list[str]:
     """
     List the simulators alive at ``endpoint`` (a liveliness query), waiting up to ``timeout``
     seconds for the first one.
 
-    :param endpoint: where to connect (``None``: as ``zenoh_config`` says).
+    :param endpoint: where to connect, one endpoint or several (``None``: as ``zenoh_config`` says).
     :param zenoh_config: optional Zenoh JSON5 configuration file.
     :return: their ids, sorted; empty when none answered.
     """
-    zsession = open_zenoh(connect=[endpoint] if endpoint else None, config_file=zenoh_config)
+    zsession = open_zenoh(connect=endpoint_list(endpoint), config_file=zenoh_config)
     try:
         deadline = time.monotonic() + timeout
         while True:
@@ -171,7 +190,7 @@ def find_simulators(endpoint: str | None, zenoh_config: str | None = None, timeo
 
 
 def open_clients(
-    endpoint: str | None,
+    endpoint: Endpoints,
     sim_ids: list[str],
     all_sims: bool = False,
     zenoh_config: str | None = None,
@@ -181,7 +200,8 @@ def open_clients(
     Connect to the simulators to train on: every one found (``all_sims``), those named in
     ``sim_ids``, or else the first one found.
 
-    :param endpoint: where to connect (``None``: as ``zenoh_config`` says).
+    :param endpoint: where to connect, one endpoint or several in one Zenoh session (``None``: as
+        ``zenoh_config`` says).
     :param zenoh_config: optional Zenoh JSON5 configuration file (TLS, client mode, ...).
     :param timeout: seconds to wait for each simulator to appear.
     :return: one open client per simulator (the caller closes them).
@@ -192,7 +212,7 @@ def open_clients(
     clients: list[SimClient] = []
     try:
         for sim_id in sim_ids or [None]:
-            clients.append(SimClient(endpoint, sim_id=sim_id, zenoh_config=zenoh_config, discover_timeout=timeout))
+            clients.append(SimClient(endpoint_list(endpoint), sim_id=sim_id, zenoh_config=zenoh_config, discover_timeout=timeout))
     except BaseException:
         for client in clients:
             client.close()
@@ -207,9 +227,9 @@ class Simulators:
     opened them; :meth:`close` closes the environment, the clients and a local simulator.
     """
 
-    endpoint: str | None
+    endpoint: Endpoints
     clients: list[SimClient]
-    env: RemoteVecEnv
+    env: VecEnv
     local: LocalSimulator | None
     closer: contextlib.ExitStack
 
@@ -223,7 +243,7 @@ class Simulators:
 
 
 def open_simulators(
-    connect: str | None,
+    connect: Endpoints,
     sim_ids: list[str],
     all_sims: bool,
     zenoh_config: str | None,
@@ -237,6 +257,12 @@ def open_simulators(
     are), connect to the simulators (see :func:`open_clients`) and open a
     :class:`~trainer.vec_env.RemoteVecEnv` of ``n_envs`` environments (default: one per simulator)
     over them. Used at the start of a run and again after a reconnect.
+
+    The simulators are asked for the ``paper`` observation whenever the run's observation is
+    computed agent-side (``egocentric``, :mod:`trainer.memory`), so that any simulator that
+    implements the paper's sensors serves the run; the environment is then wrapped in a
+    :class:`~trainer.vec_env.RobotMemoryVecEnv`, which also gives the action masks (for the
+    ``paper`` observation too). Other presets are the simulator's own and pass through.
 
     :param timeout: seconds to wait for each simulator to appear.
     :return: everything opened (the caller closes it).
@@ -256,7 +282,10 @@ def open_simulators(
         n_envs = n_envs or len(clients)
         if n_envs < len(clients):
             raise UsageError(f"--n-envs {n_envs} is fewer than the {len(clients)} simulators to use")
-        env = RemoteVecEnv(n_envs, clients=clients, **env_kwargs)
+        env = RemoteVecEnv(n_envs, clients=clients, **simulator_settings(env_kwargs))
+        observation = env_kwargs.get("observation", "paper")
+        if observation in ("paper", *AGENT_SIDE_OBSERVATIONS):
+            env = RobotMemoryVecEnv(env, observation)
         stack.callback(env.close)
         return Simulators(endpoint, clients, env, local, stack.pop_all())
 
@@ -285,7 +314,7 @@ def run_training(
     obstacles: int | list[int] | None = None,
     steps: int | None = None,
     n_envs: int | None = None,
-    connect: str | None = None,
+    connect: Endpoints = None,
     sim_id: str | list[str] | None = None,
     all_sims: bool = False,
     zenoh_config: str | None = None,
@@ -297,6 +326,8 @@ def run_training(
     overrides: list[str] | tuple[str, ...] = (),
     save_every: int | None = None,
     observation: str | None = None,
+    width: int | None = None,
+    height: int | None = None,
     milestones: list[int] | None = None,
     reconnect: bool = False,
     reconnect_timeout: float = 120.0,
@@ -311,8 +342,8 @@ def run_training(
     :param steps: total environment steps of the run (default: 500k without obstacles, 40M with);
         when resuming, training continues until the model has this many steps.
     :param n_envs: environments stepped together (default: one per simulator, or the checkpoint's).
-    :param connect: Zenoh endpoint of a running simulator (or router); ``None`` (and no
-        ``zenoh_config``) starts a local one.
+    :param connect: Zenoh endpoint of a running simulator (or router), or several endpoints
+        reached through one Zenoh session; ``None`` (and no ``zenoh_config``) starts a local one.
     :param sim_id: the simulator(s) to use; with several, the environments are split over them
         (``None``: the first one found / a fresh local id).
     :param all_sims: spread the environments over every simulator found at ``connect``.
@@ -327,7 +358,10 @@ def run_training(
     :param config: YAML file of hyperparameter overrides.
     :param overrides: ``key=value`` hyperparameter overrides, applied after ``config``.
     :param save_every: steps between periodic checkpoints (default: a twentieth of ``steps``).
-    :param observation: observation preset (default ``"paper"``).
+    :param observation: observation preset (default ``"paper"``); ``"egocentric"`` is computed
+        on the trainer's side from the simulator's ``paper`` observation (:mod:`trainer.memory`).
+    :param width: grid width in cells (default 9, the paper's).
+    :param height: grid height in cells (default 9).
     :param milestones: step counts of the named checkpoints (default: the paper's, see
         :func:`trainer.callbacks.paper_milestones`).
     :param reconnect: when the simulator is lost, save a checkpoint and wait up to
@@ -351,7 +385,7 @@ def run_training(
             stored = read_settings(resume)
         except ValueError as exc:
             raise UsageError(f"--resume: {exc}") from None
-        _check_matches(stored, algo=algo, obstacles=obstacles, observation=observation)
+        _check_matches(stored, algo=algo, obstacles=obstacles, observation=observation, width=width, height=height)
         if config is not None or overrides:
             raise UsageError("--config/--set cannot change a resumed run: its hyperparameters come from the checkpoint")
         if out is not None and Path(out).resolve() != run_dir_of(resume).resolve():
@@ -365,13 +399,17 @@ def run_training(
         if algo is None:
             raise UsageError("--algo is required (ppo, a2c or maskable_ppo), unless you --resume a checkpoint")
         obstacles = 0 if obstacles is None else obstacles
-        env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation=observation or "paper")
+        env_kwargs = env_settings(
+            obstacles=obstacles, seed=seed, observation=observation or "paper", width=width or 9, height=height or 9
+        )
+        check_not_env_settings(overrides)
         hyperparams = resolve_hyperparams(algo, config, overrides)
         steps = steps or default_steps(obstacles)
         run_dir = Path(out) if out is not None else default_run_dir(algo, obstacles)
         if (run_dir / "settings.json").exists():
             raise UsageError(f"--out {run_dir} already holds a run; resume it with --resume or choose another --out")
     sim_ids = [sim_id] if isinstance(sim_id, str) else list(sim_id or [])
+    connect = endpoint_list(connect)
     local_sim = connect is None and zenoh_config is None
     if local_sim and len(sim_ids) > 1:
         raise UsageError("several --sim need --connect: without it one local simulator is started")
@@ -414,7 +452,7 @@ def run_training(
         # 3. The model.
         cls = algorithm_class(algo)
         if resume is not None:
-            model = cls.load(resume, env=sims.env, device=device)
+            model = load_on(cls, resume, sims.env, device)
             if seed is not None:
                 model.set_random_seed(seed)
         else:
@@ -454,7 +492,7 @@ def run_training(
                 if not (reconnect and stop.reason == "lost"):
                     raise stop from None
                 # --reconnect: wait for a simulator, then continue on a new environment.
-                where = "a new local simulator" if sims.local else f"a simulator at {sims.endpoint or zenoh_config}"
+                where = "a new local simulator" if sims.local else f"a simulator at {shown(sims.endpoint) or zenoh_config}"
                 print(f"lost simulator {names} at {model.num_timesteps} steps; checkpoint saved at {saved}; "
                       f"waiting up to {reconnect_timeout:g} s for {where} ...", flush=True)  # fmt: skip
                 lost_at = time.monotonic()
@@ -471,7 +509,7 @@ def run_training(
                 settings["simulators"] = [client.hello.get("simulator", {}) for client in sims.clients]
                 reconnects += 1
                 model.logger.record("fault/reconnects", reconnects)
-                print(f"reconnected to simulator {sims.names} at {sims.endpoint} after "
+                print(f"reconnected to simulator {sims.names} at {shown(sims.endpoint)} after "
                       f"{time.monotonic() - lost_at:.1f} s (reconnect {reconnects}); "
                       f"continuing from {model.num_timesteps} steps", flush=True)  # fmt: skip
             except Exception:
@@ -526,9 +564,52 @@ def _stopped(
     return TrainingStopped(reason, f"{what}; checkpoint saved to {saved}; resume with: {command}", saved, command)
 
 
+# Settings of the environment that have options of their own (not hyperparameters for --set).
+_ENV_OPTIONS = {"width": "--width", "height": "--height", "obstacles": "--obstacles", "observation": "--observation",
+                "seed": "--seed", "n_envs": "--n-envs"}  # fmt: skip
+
+
+def check_not_env_settings(overrides: list[str] | tuple[str, ...]) -> None:
+    """
+    :raises UsageError: when a ``--set KEY=VALUE`` names a setting of the environment, saying which option sets it.
+    """
+    for pair in overrides:
+        key, _, value = pair.partition("=")
+        if key.strip() in _ENV_OPTIONS:
+            raise UsageError(
+                f"--set {pair}: {key.strip()} is not a hyperparameter; use {_ENV_OPTIONS[key.strip()]} {value.strip()}"
+            )
+
+
+def load_on(cls: type, checkpoint: str | Path, env: VecEnv, device: str = "auto") -> Any:
+    """
+    Load ``checkpoint`` with ``env`` attached (to train on).
+
+    :raises UsageError: in one line, when the model's observation or action space is not the environment's.
+    """
+    try:
+        return cls.load(checkpoint, env=env, device=device)
+    except ValueError as exc:
+        if "spaces do not match" not in str(exc):
+            raise
+        stored = read_settings(checkpoint)["env"]
+        raise UsageError(
+            f"{checkpoint} was trained on the {stored.get('observation', 'paper')} observation of a "
+            f"{stored.get('width', 9)}x{stored.get('height', 9)} grid and does not fit these environments "
+            f"({str(exc).splitlines()[0]})"
+        ) from None
+
+
 def _check_matches(stored: dict[str, Any], **given: Any) -> None:
     """Refuse explicit options that contradict the checkpoint being resumed."""
-    actual = {"algo": stored["algo"], "obstacles": stored["env"]["obstacles"], "observation": stored["env"]["observation"]}
+    env = stored["env"]
+    actual = {
+        "algo": stored["algo"],
+        "obstacles": env["obstacles"],
+        "observation": env["observation"],
+        "width": env.get("width", 9),
+        "height": env.get("height", 9),
+    }
     for key, value in given.items():
         if value is not None and value != actual[key]:
             raise UsageError(

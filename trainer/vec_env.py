@@ -5,6 +5,10 @@ Each simulator holds one session of its share of the environments, created with
 concurrently when there are several), and the simulator resets ended environments itself.
 The reply's ``final`` block becomes SB3's ``terminal_observation``, ``TimeLimit.truncated``,
 ``episode`` and ``is_success`` infos, so no ``Monitor`` wrapper is needed.
+
+:class:`RobotMemoryVecEnv` wraps a VecEnv on the ``paper`` observation in its robots' memories
+(:class:`trainer.memory.RobotMemory`): the ``egocentric`` observation and the action masks are
+computed on the trainer's side, so a simulator needs only the paper's sensors.
 """
 
 from __future__ import annotations
@@ -15,10 +19,11 @@ from typing import Any, Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn, VecEnvWrapper
 
 from protocol.client import RemoteSession, SimClient
 from protocol.errors import ProtocolError
+from trainer.memory import AGENT_SIDE_OBSERVATIONS, PAPER_RAYS, RobotMemory, check_paper_space, check_presets, setting
 from trainer.remote_env import Obstacles, env_settings, info_at
 from trainer.spaces import to_gym_space
 
@@ -99,6 +104,7 @@ class RemoteVecEnv(VecEnv):
         try:
             offset = 0
             for sim_client, share in zip(self.clients, split_envs(n_envs, len(self.clients))):
+                check_presets(sim_client, self.settings)
                 self.sessions.append(sim_client.create(**self._session_settings(offset), num_envs=share, autoreset=True))
                 self.offsets.append(offset)
                 offset += share
@@ -300,3 +306,104 @@ class RemoteVecEnv(VecEnv):
             start = info_at(step_info, int(local))
             start["scenario"] = self.scenarios[g]
             self.reset_infos[g] = start
+
+
+class RobotMemoryVecEnv(VecEnvWrapper):
+    """A batch of environments on the ``paper`` observation, seen through their robots' memories.
+
+    The wrapped VecEnv autoresets (as SB3's do): for an environment whose episode ended, its
+    ``infos[i]["terminal_observation"]`` (the paper's) is recorded as the episode's last step
+    and replaced by the memory's observation of it, then the memory restarts from the
+    returned observation, the new episode's first. :meth:`action_masks` and
+    ``env_method("action_masks")`` give the masks ``MaskablePPO`` reads.
+
+    :param venv: a VecEnv whose observations are the paper's, e.g. a
+        :class:`~trainer.vec_env.RemoteVecEnv` created with ``observation="paper"``.
+    :param observation: ``"egocentric"`` or ``"paper"`` (then only the masks are added).
+    :param width: grid width (default: ``venv.settings["width"]``).
+    :param height: grid height (default: from the settings too).
+    :param initial_coverage: the sessions' coverage rule at reset (default: from the settings, else ``"start"``).
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        observation: str = "egocentric",
+        width: int | None = None,
+        height: int | None = None,
+        initial_coverage: str | None = None,
+    ) -> None:
+        if observation not in ("paper", *AGENT_SIDE_OBSERVATIONS):
+            raise ValueError(f"observation {observation!r} is not computed agent-side; choose paper or egocentric")
+        check_paper_space(venv.observation_space, "the vectorized environment")
+        self.memory = RobotMemory(
+            venv.num_envs,
+            int(setting(venv, "width", width, 9)),
+            int(setting(venv, "height", height, 9)),
+            str(setting(venv, "initial_coverage", initial_coverage, "start")),
+        )
+        self.observation = observation
+        space = venv.observation_space if observation == "paper" else self.memory.observation_space(observation)
+        super().__init__(venv, observation_space=space)
+        self.reset_infos = venv.reset_infos  # the same list: the wrapped VecEnv fills it
+        self._actions: np.ndarray | None = None
+
+    def reset(self) -> VecEnvObs:
+        """Reset every environment; the memories start from the first observations."""
+        obs = self.venv.reset()
+        self.reset_infos = self.venv.reset_infos
+        if self.observation == "paper":
+            self.memory.rays[:] = np.asarray(obs)[:, PAPER_RAYS] >= 0.5
+        else:
+            self.memory.reset(obs)
+        return self._observe(obs)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        """Remember the actions (the memory needs them) and pass them on."""
+        self._actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+        self.venv.step_async(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """Step, remember what every robot sensed, and restart the memories of ended episodes."""
+        assert self._actions is not None, "step_async must be called before step_wait"
+        obs, rewards, dones, infos = self.venv.step_wait()
+        if self.observation == "paper":  # nothing to remember: the masks are the current rays
+            self.memory.rays[:] = np.asarray(obs)[:, PAPER_RAYS] >= 0.5
+        else:
+            done = np.flatnonzero(dones)
+            last = np.array(obs, dtype=np.float32, copy=True)
+            for i in done:
+                last[i] = infos[i]["terminal_observation"]
+            self.memory.step(self._actions, last)
+            if done.size:
+                ended = self.memory.egocentric(done)
+                for k, i in enumerate(done):
+                    infos[i]["terminal_observation"] = ended[k]
+                self.memory.reset(obs[done], done)
+        self._actions = None
+        masks = self.memory.action_mask()
+        for i, info in enumerate(infos):
+            if "terminal_observation" not in info:  # an ended episode's info describes its end, not the next start
+                info["action_mask"] = masks[i]
+        self.reset_infos = self.venv.reset_infos
+        return self._observe(obs), rewards, dones, infos
+
+    def action_masks(self) -> np.ndarray:
+        """The moves each robot does not know to be blocked, bool ``(num_envs, 4)``."""
+        return self.memory.action_mask()
+
+    def has_attr(self, attr_name: str) -> bool:
+        """``action_masks`` is answered here; anything else by the wrapped VecEnv."""
+        return attr_name == "action_masks" or self.venv.has_attr(attr_name)
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        """``action_masks`` (what sb3-contrib's MaskablePPO calls) from the memories; other methods go to the wrapped VecEnv."""
+        if method_name == "action_masks":
+            masks = self.memory.action_mask()
+            return [masks[i] for i in self._get_indices(indices)]
+        return self.venv.env_method(method_name, *method_args, indices=indices, **method_kwargs)
+
+    def _observe(self, obs: np.ndarray) -> np.ndarray:
+        if self.observation == "paper":
+            return obs
+        return self.memory.egocentric()
