@@ -7,8 +7,11 @@ Each package exposes ``register(subparsers)``, which adds its subcommands and se
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import sys
+
+from covrl import __version__
 
 # Packages whose cli.register() adds subcommands, in the order of ``covrl --help``.
 _COMMAND_MODULES = (
@@ -26,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="covrl",
         description="Coverage path planning with deep RL: simulator, protocol and trainer.",
     )
+    parser.add_argument("--version", action="version", version=f"covrl {__version__} (protocol {_protocol_version()})")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _COMMAND_MODULES:
         try:
@@ -40,10 +44,45 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _protocol_version() -> str:
+    from protocol.version import PROTOCOL_VERSION
+
+    return PROTOCOL_VERSION
+
+
+def command_parser(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.ArgumentParser:
+    """The (sub)command parser that ``argv`` reaches, e.g. ``covrl sim list``'s for ``["sim", "list", ...]``."""
+    while True:
+        subparsers = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        name = next((word for word in argv if subparsers and word in subparsers[0].choices), None)
+        if name is None:
+            return parser
+        parser = subparsers[0].choices[name]
+        argv = argv[argv.index(name) + 1 :]
+
+
+def refuse_unknown(parser: argparse.ArgumentParser, argv: list[str], unknown: list[str]) -> None:
+    """Exit 2 on unknown arguments like argparse does, suggesting the closest option of the command (``--algorithm``: ``--algo``)."""
+    command = command_parser(parser, argv)
+    options = [option for action in command._actions for option in action.option_strings if option.startswith("--")]
+    hints = []
+    for word in unknown:
+        if word.startswith("--"):
+            close = difflib.get_close_matches(word.partition("=")[0], options, n=1, cutoff=0.6)
+            close = close or [option for option in options if word.startswith(option) or option.startswith(word.partition("=")[0])][:1]
+            if close:
+                hints.append(f"{word}: did you mean {close[0]}?")
+    hint = f" ({'; '.join(hints)})" if hints else f"; see {command.prog} --help"
+    command.error(f"unrecognized arguments: {' '.join(unknown)}{hint}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``covrl`` with ``argv`` (default: the process arguments) and return its exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        refuse_unknown(parser, argv, unknown)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -65,10 +65,11 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
 def run_eval(args: argparse.Namespace) -> int:
     """``covrl eval``: print the table; write the CSV and trajectories when asked.
 
-    :return: 0 on success, 2 on bad arguments or files, 1 when the simulator fails or an agent
-        could not be evaluated (the other rows are printed).
+    :return: 0 on success, 2 on bad arguments or files or an unreachable simulator (as
+        ``covrl train``), 1 when the simulator fails or an agent could not be evaluated (the
+        other rows are printed).
     """
-    from protocol.errors import ProtocolError
+    from protocol.errors import ProtocolError, SimulatorUnreachable
 
     if args.list_agents:
         print("\n".join(AGENTS))
@@ -93,7 +94,7 @@ def run_eval(args: argparse.Namespace) -> int:
         )
     except (ProtocolError, RuntimeError) as exc:
         print(f"covrl eval: {exc}", file=sys.stderr)
-        return 1
+        return 2 if isinstance(exc, SimulatorUnreachable) else 1
     rows, summaries, failed = [], [], []
     for result in results:
         if isinstance(result, AgentFailure):

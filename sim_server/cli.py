@@ -295,7 +295,7 @@ def format_status_table(rows: list[tuple[str, dict[str, Any] | None]]) -> str:
 def run_list(args: argparse.Namespace) -> int:
     """``list``: print one line per simulator found: id, sessions, envs, steps/s.
 
-    :return: 0 (also when none is found: a hint is printed), 2 on bad Zenoh options
+    :return: 0 when simulators were found, 1 when none was (a hint is printed), 2 on bad Zenoh options
     """
     from protocol.transport import open_zenoh
 
@@ -309,11 +309,9 @@ def run_list(args: argparse.Namespace) -> int:
         sim_ids = discover(zsession, args.timeout)
         if not sim_ids:
             where = ", ".join(connect) or args.zenoh_config
-            print(
-                f"no simulator found via {where}; start one with: covrl sim serve --listen {DEFAULT_CONNECT}",
-                file=sys.stderr,
-            )
-            return 0
+            listen = next((endpoint for endpoint in connect if endpoint.startswith("tcp/")), DEFAULT_CONNECT)
+            print(f"no simulator found via {where}; start one with: covrl sim serve --listen {listen}", file=sys.stderr)
+            return 1
         print(format_status_table([(sim_id, query_status(zsession, sim_id, args.timeout)) for sim_id in sim_ids]))
     finally:
         zsession.close()

@@ -58,10 +58,11 @@ def test_list_shows_each_simulator_and_its_load(start_sim_server: Callable[..., 
 
 
 def test_list_without_simulators_says_how_to_start_one():
-    result = run_module("list", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout", "0.5")
-    assert result.returncode == 0
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    result = run_module("list", "--connect", endpoint, "--timeout", "0.5")
+    assert result.returncode == 1  # nothing found
     assert result.stdout == ""
-    assert "covrl sim serve --listen" in result.stderr
+    assert f"covrl sim serve --listen {endpoint}" in result.stderr  # the endpoint given, not the default
 
 
 def test_router_relays_between_a_simulator_and_a_client():

@@ -16,7 +16,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from protocol.client import SimClient
 from trainer import RemoteCoverageEnv, RemoteVecEnv
-from trainer.callbacks import CheckpointCallback, CoverageStatsCallback, paper_milestones, steps_label
+from trainer.callbacks import MilestoneCheckpointCallback, CoverageStatsCallback, paper_milestones, steps_label
 from trainer.checkpoints import load_policy, read_settings, save_checkpoint
 from trainer.hyperparams import (
     HyperparamError,
@@ -187,7 +187,7 @@ def test_config_file_then_set_flags_override_the_defaults(tmp_path):
     [
         ("ppo", ["n_step=64"], "'n_step'.*did you mean 'n_steps'"),
         ("a2c", ["batch_size=64"], "'batch_size' for a2c"),
-        ("ppo", ["n_steps=lots"], "'n_steps' for ppo must be a int"),
+        ("ppo", ["n_steps=lots"], "'n_steps' for ppo must be an integer"),
         ("ppo", ["normalize_advantage=1"], "'normalize_advantage'"),
         ("ppo", ["n_steps"], "key=value"),
     ],
@@ -219,7 +219,7 @@ def _drive(callback, counts):
 
 def test_checkpoints_at_milestones_and_periodically():
     saved = []
-    callback = CheckpointCallback(lambda name: saved.append(name) or name, paper_milestones(0), save_every=40_000)
+    callback = MilestoneCheckpointCallback(lambda name: saved.append(name) or name, paper_milestones(0), save_every=40_000)
     _drive(callback, list(range(0, 320_001, 16_384)))  # steps arrive in chunks that miss the exact marks
     assert [n for n in saved if n.startswith("milestone")] == ["milestone_100k", "milestone_300k"]
     periodic = [n for n in saved if n.startswith("step")]
@@ -229,14 +229,14 @@ def test_checkpoints_at_milestones_and_periodically():
 
 def test_a_milestone_and_a_periodic_checkpoint_on_the_same_step_are_saved_once():
     saved = []
-    callback = CheckpointCallback(lambda name: saved.append(name) or name, [100_000], save_every=50_000)
+    callback = MilestoneCheckpointCallback(lambda name: saved.append(name) or name, [100_000], save_every=50_000)
     _drive(callback, [0, 50_000, 100_000, 150_000])
     assert saved == ["step_000050000", "milestone_100k", "step_000150000"]
 
 
 def test_resumed_training_does_not_repeat_milestones():
     saved = []
-    callback = CheckpointCallback(lambda name: saved.append(name) or name, [100_000, 300_000], save_every=None)
+    callback = MilestoneCheckpointCallback(lambda name: saved.append(name) or name, [100_000, 300_000], save_every=None)
     _drive(callback, [150_000, 160_000, 310_000])
     assert saved == ["milestone_300k"]
 

@@ -15,9 +15,11 @@ from typing import Callable
 
 
 def _positive_int(text: str) -> int:
+    """A positive integer, also written ``100_000`` or ``1e5`` (as ``--set`` takes ``3e-4``)."""
     try:
-        value = int(text.replace("_", ""))
-    except ValueError:
+        number = float(text.replace("_", ""))
+        value = int(number) if number.is_integer() else 0
+    except (ValueError, OverflowError):
         value = 0
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
@@ -103,6 +105,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "(same --sim; a new local one without --connect) and continue training")
     parser.add_argument("--reconnect-timeout", type=float, default=120.0, metavar="S",
                         help="seconds to wait for a simulator with --reconnect before stopping (default 120)")
+    parser.add_argument("--eval-scenarios", metavar="FILE",
+                        help="evaluate the policy on these layouts every --eval-every steps, as covrl eval does "
+                        "(eval/* in TensorBoard), and keep the best model as best_model.zip")
+    parser.add_argument("--eval-every", type=_positive_int, metavar="N",
+                        help="steps between evaluations on --eval-scenarios (default: --save-every's period)")
     parser.set_defaults(func=main)  # fmt: skip
     _register_imitate(subparsers)
 
@@ -256,5 +263,7 @@ def main(args: argparse.Namespace) -> int:
             height=args.height,
             reconnect=args.reconnect,
             reconnect_timeout=args.reconnect_timeout,
+            eval_scenarios=args.eval_scenarios,
+            eval_every=args.eval_every,
         ),
     )

@@ -187,8 +187,24 @@ def resolve_hyperparams(
     params = default_hyperparams(algo)
     if config_file is not None:
         params.update(validate_hyperparams(algo, load_config(config_file)))
-    params.update(validate_hyperparams(algo, parse_overrides(overrides)))
+    for key, value in parse_overrides(overrides).items():
+        head, dot, path = key.partition(".")
+        if dot:  # policy_kwargs.net_arch=[512,512]: one entry of a mapping, the others kept
+            value = _with_entry(params.get(head), path, value, key)
+        params.update(validate_hyperparams(algo, {head: value}))
     return params
+
+
+def _with_entry(mapping: Any, path: str, value: Any, key: str) -> dict[str, Any]:
+    """A copy of ``mapping`` with ``value`` at the dotted ``path`` (``a.b`` sets ``mapping["a"]["b"]``)."""
+    if mapping is None:
+        mapping = {}
+    if not isinstance(mapping, dict):
+        raise HyperparamError(f"--set {key}=...: {key.partition('.')[0]!r} is not a mapping, so it has no entry {path!r}")
+    first, dot, rest = path.partition(".")
+    if not first:
+        raise HyperparamError(f"--set {key}=...: empty name in the dotted key")
+    return {**mapping, first: _with_entry(mapping.get(first), rest, value, key) if dot else value}
 
 
 def model_kwargs(hyperparams: dict[str, Any]) -> dict[str, Any]:
@@ -240,4 +256,8 @@ def _coerce(algo: str, key: str, value: Any, default: Any) -> Any:
             return value
     else:
         return value
-    raise HyperparamError(f"hyperparameter {key!r} for {algo} must be a {type(default).__name__}, got {value!r}")
+    raise HyperparamError(f"hyperparameter {key!r} for {algo} must be {_KIND_NAMES.get(type(default), type(default).__name__)}, got {value!r}")
+
+
+# How the expected type of a hyperparameter is named in an error.
+_KIND_NAMES = {bool: "true or false", int: "an integer", float: "a number", dict: "a mapping", list: "a list", str: "a string"}

@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecEnv
 
 from protocol.client import SimClient, discover_simulators
@@ -36,8 +35,8 @@ from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost
 from protocol.transport import open_zenoh
 from protocol.version import PROTOCOL_VERSION
 from trainer.callbacks import (
-    CheckpointCallback,
     CoverageStatsCallback,
+    MilestoneCheckpointCallback,
     ProgressCallback,
     paper_milestones,
     step_checkpoint_name,
@@ -47,7 +46,9 @@ from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint
 from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
 from trainer.local_sim import LocalSimulator, SimulatorStartError
 from trainer.memory import AGENT_SIDE_OBSERVATIONS, simulator_settings
+from trainer.periodic_eval import evaluation_callbacks
 from trainer.remote_env import env_settings
+from trainer.training_log import training_logger
 from trainer.vec_env import RemoteVecEnv, RobotMemoryVecEnv
 
 Endpoints = str | list[str] | None  # one Zenoh endpoint, several (one Zenoh session), or None
@@ -332,6 +333,8 @@ def run_training(
     reconnect: bool = False,
     reconnect_timeout: float = 120.0,
     verbose: int = 1,
+    eval_scenarios: str | Path | None = None,
+    eval_every: int | None = None,
 ) -> TrainResult:
     """
     Train PPO or A2C on the coverage task (the paper's setup by default) and save the results.
@@ -368,7 +371,11 @@ def run_training(
         ``reconnect_timeout`` seconds for a simulator at the same endpoint (the same ids, if
         given; a fresh local one without ``connect``), then continue training on it.
     :param reconnect_timeout: seconds to wait for a simulator after a loss, with ``reconnect``.
-    :param verbose: 1 prints SB3's log table and a summary, 0 prints nothing.
+    :param verbose: 1 prints progress lines (a bar on a terminal) and a summary, 2 also SB3's
+        log tables (always in ``train.log`` and ``tb/``), 0 prints nothing.
+    :param eval_scenarios: a scenario file to evaluate the policy on every ``eval_every`` steps
+        (as ``covrl eval`` does); the best model so far is saved as ``best_model.zip``.
+    :param eval_every: steps between evaluations (default: ``save_every``).
     :return: where things went and the statistics of the last 100 episodes.
     :raises UsageError: invalid or contradictory arguments.
     :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved; with
@@ -418,6 +425,9 @@ def run_training(
     if reconnect_timeout <= 0:
         raise UsageError("--reconnect-timeout must be positive")
     save_every = save_every or default_save_every(steps)
+    # Checked before any simulator starts; the callbacks reach the simulators and save() once training runs.
+    evaluations = evaluation_callbacks(eval_scenarios, eval_every, save_every, env_kwargs,
+                                       lambda: sims.clients[0], lambda: save("best_model", run_dir / "best_model.zip"))  # fmt: skip
     milestones = paper_milestones(env_kwargs["obstacles"]) if milestones is None else milestones
     settings: dict[str, Any] = {
         "algo": algo,
@@ -459,7 +469,7 @@ def run_training(
             # A copy: SB3 writes into policy_kwargs (A2C adds its optimizer class), settings stay JSON.
             model = cls("MlpPolicy", sims.env, seed=seed, device=device, verbose=0, **model_kwargs(hyperparams))
         run_dir.mkdir(parents=True, exist_ok=True)
-        model.set_logger(configure(str(run_dir / "tb"), ["stdout", "tensorboard"] if verbose else ["tensorboard"]))
+        model.set_logger(training_logger(run_dir, verbose))
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
 
         def save(name: str, path: Path | None = None) -> Path:
@@ -467,8 +477,8 @@ def run_training(
 
         # 4. Learn; save whatever happens.
         stats = CoverageStatsCallback()
-        checkpoints = CheckpointCallback(save, milestones, save_every)
-        progress = ProgressCallback(steps, stats)
+        checkpoints = MilestoneCheckpointCallback(save, milestones, save_every)
+        progress = ProgressCallback(steps, stats, lines=10 if verbose else 0)
         started, steps_at_start = time.time(), model.num_timesteps
         _say(verbose, f"training {algo} on {n_envs} env(s), {env_kwargs['obstacles']} obstacles, "
                       f"from {model.num_timesteps} to {steps} steps; run directory {run_dir}")  # fmt: skip
@@ -477,7 +487,7 @@ def run_training(
             try:
                 model.learn(
                     total_timesteps=steps - model.num_timesteps,
-                    callback=[stats, checkpoints, progress],
+                    callback=[stats, checkpoints, progress, *evaluations],
                     reset_num_timesteps=False,
                 )
                 break
