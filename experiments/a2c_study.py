@@ -12,7 +12,9 @@ sampled and with most-likely actions, and records what the agent learned:
 - ``state_dependence``: how much the policy's move probabilities depend on where the robot is:
   the mean total-variation distance between the policy at each cell (no obstacle in sight, at
   several coverage counts) and its average over the cells. 0 means the same distribution
-  everywhere (a biased random walk), 1 a different deterministic move in every cell.
+  everywhere (a biased random walk), 1 a different deterministic move in every cell;
+- ``drift``: that average (east, west, north, south) twenty times during training: which way
+  the policy pushes the robot, and how that changes while it learns.
 
 Training runs in this process (:class:`~sim_server.in_process.InProcessClient`: the very world
 code the simulator process serves, minus Zenoh) so that the study fits in an afternoon; so
@@ -186,6 +188,30 @@ def state_dependence(model: A2C, width: int = 9, height: int = 9) -> float:
     return float(np.mean(0.5 * np.abs(probs - probs.mean(axis=1, keepdims=True)).sum(axis=-1)))
 
 
+def mean_policy(model: A2C, width: int = 9, height: int = 9) -> np.ndarray:
+    """The policy's move probabilities (E, W, N, S) averaged over every cell, nothing in sight."""
+    obs = np.zeros((width * height, 11), np.float32)
+    obs[:, 0] = np.repeat(np.arange(width), height) / (width - 1)
+    obs[:, 1] = np.tile(np.arange(height), width) / (height - 1)
+    obs[:, 10] = 20 / (width * height)
+    with torch.no_grad():
+        return model.policy.get_distribution(torch.as_tensor(obs)).distribution.probs.numpy().mean(axis=0)
+
+
+class DriftTrace(BaseCallback):
+    """Records :func:`mean_policy` every ``every`` steps: where the policy pushes the robot, over time."""
+
+    def __init__(self, every: int) -> None:
+        super().__init__()
+        self.every = every
+        self.trace: list[tuple[int, list[float]]] = []
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.every < self.training_env.num_envs:
+            self.trace.append((self.num_timesteps, [round(float(p), 3) for p in mean_policy(self.model)]))
+        return True
+
+
 def evaluate_model(model: A2C, condition: Condition, deterministic: bool) -> dict[str, float]:
     """Success rate and mean steps on the open-grid scenario set, in this process."""
     scenarios = read_scenarios(SCENARIOS)
@@ -213,8 +239,8 @@ def run_one(condition: Condition, seed: int, steps: int, save_dir: Path | None) 
     try:
         model = A2C("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **model_kwargs(params))
         model.set_logger(configure(None, []))
-        stats = TrainStats()
-        model.learn(total_timesteps=steps, callback=stats)
+        stats, drift = TrainStats(), DriftTrace(max(steps // 20, 1))
+        model.learn(total_timesteps=steps, callback=[stats, drift])
     finally:
         venv.close()
     train_seconds = time.time() - started
@@ -231,6 +257,7 @@ def run_one(condition: Condition, seed: int, steps: int, save_dir: Path | None) 
         "explained_variance": mean("train/explained_variance"),
         "train_ep_len": float(np.mean([e["l"] for e in model.ep_info_buffer])) if model.ep_info_buffer else float("nan"),
         "state_dependence": state_dependence(model),
+        "drift": drift.trace,
     }
     for mode, deterministic in (("sampled", False), ("argmax", True)):
         result = evaluate_model(model, condition, deterministic)
