@@ -12,7 +12,8 @@ process). Two settings are measured:
 
 Three ways are timed, in alternation: ``remote`` (SB3's synchronous loop through Zenoh, the
 old way), ``overlap`` (through Zenoh with the overlapped collector of :mod:`trainer.overlap`:
-the environments in :data:`OVERLAP_GROUPS` groups, one session each, so that the simulator
+the environments in :data:`OVERLAP_GROUPS` groups, one
+:class:`~trainer.eager_vec_env.EagerRemoteVecEnv` (one session) each, so that the simulator
 steps one group while the policy acts for the other; with one environment only the
 bookkeeping overlaps) and ``in_process``.
 
@@ -36,6 +37,7 @@ from benchmarks.timing import median
 from protocol.client import SimClient
 from trainer.hyperparams import algorithm_class, default_hyperparams
 from trainer.local_sim import LocalSimulator
+from trainer.eager_vec_env import EagerRemoteVecEnv
 from trainer.grouped_vec_env import split_groups
 from trainer.overlap import overlapped_class
 from trainer.vec_env import RemoteVecEnv
@@ -89,7 +91,7 @@ def time_ppo(client: Any, n_envs: int, params: dict[str, Any], rollouts: int, gr
 
     :param client: a :class:`SimClient` or an :class:`InProcessClient`
     :param groups: collect with the overlapped collector over this many groups (one
-        RemoteVecEnv each); ``None``: one RemoteVecEnv and SB3's own loop
+        EagerRemoteVecEnv each); ``None``: one RemoteVecEnv and SB3's own loop
     :return: ``{"fps", "rollout_fps"}``
     """
     cls = algorithm_class("ppo")
@@ -97,7 +99,7 @@ def time_ppo(client: Any, n_envs: int, params: dict[str, Any], rollouts: int, gr
         env = RemoteVecEnv(n_envs, client=client, obstacles=OBSTACLES, seed=0)
     else:
         cls = overlapped_class(cls)
-        env = split_groups(n_envs, groups, lambda share, offset: RemoteVecEnv(share, client=client, obstacles=OBSTACLES, seed=offset))
+        env = split_groups(n_envs, groups, lambda share, offset: EagerRemoteVecEnv(share, client=client, obstacles=OBSTACLES, seed=offset))
     try:
         model = cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **params)
         timer = RolloutTimer()

@@ -132,6 +132,7 @@ class SimClient:
         self._seen: list[str] = []  # simulator ids whose token is alive, in order of arrival
         self._seen_changed = threading.Condition()
         self._queriers: dict[str, zenoh.Querier] = {}
+        self._queriers_lock = threading.Lock()  # threads stepping several sessions declare one Querier per op
         self._sim_zid: str | None = None  # the Zenoh session that answered hello
         self._lost_at: float | None = None  # monotonic time the simulator's token disappeared
         suspension.watch()  # started now, so that a later suspension is noticed
@@ -261,9 +262,18 @@ class SimClient:
     # -- requests ---------------------------------------------------------------------------
 
     def _querier(self, op: str) -> zenoh.Querier:
-        """The Querier of ``op`` with the default timeout, declared once (the key is reused)."""
+        """The Querier of ``op`` with the default timeout, declared once (the key is reused).
+
+        Declared under a lock: two threads declaring it at once each got one, and the Querier
+        that was not kept was dropped, which ended its query with no reply ("sent no reply").
+        """
         querier = self._queriers.get(op)
-        if querier is None:
+        if querier is not None:
+            return querier
+        with self._queriers_lock:
+            querier = self._queriers.get(op)
+            if querier is not None:
+                return querier
             querier = self._zenoh.declare_querier(
                 keys.rpc_key(self.sim_id, op),
                 timeout=self.timeout,
@@ -273,7 +283,7 @@ class SimClient:
                 target=zenoh.QueryTarget.ALL,
             )
             self._queriers[op] = querier
-        return querier
+            return querier
 
     def request(self, op: str, payload: dict[str, Any], timeout: float | None = None) -> dict:
         """Send one raw request and return the decoded reply map.

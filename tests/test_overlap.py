@@ -17,6 +17,8 @@ from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.callbacks import BaseCallback
 
 from protocol.client import SimClient
+from sim_server.in_process import InProcessClient
+from trainer.eager_vec_env import EagerRemoteVecEnv, sends_on_step_async
 from trainer.grouped_vec_env import GroupedVecEnv, split_groups
 from trainer.overlap import OverlappedRollouts, can_overlap, overlap_groups, overlapped_class
 from trainer.vec_env import RemoteVecEnv
@@ -40,15 +42,15 @@ class BufferRecorder(BaseCallback):
         self.rollouts.append({name: getattr(buffer, name).copy() for name in fields})
 
 
-def grouped_env(client: SimClient, n_envs: int, n_groups: int, **settings) -> GroupedVecEnv:
-    """``n_envs`` environments in ``n_groups`` RemoteVecEnvs (one session each) on ``client``'s simulator."""
+def grouped_env(client: SimClient, n_envs: int, n_groups: int, group_class: type = RemoteVecEnv, **settings) -> GroupedVecEnv:
+    """``n_envs`` environments in ``n_groups`` VecEnvs of ``group_class`` (one session each) on ``client``'s simulator."""
     base = {"obstacles": 5, "max_steps": 12, **settings}  # short episodes: collisions and timeouts happen
-    return split_groups(n_envs, n_groups, lambda share, offset: RemoteVecEnv(share, client=client, seed=100 + offset, **base))
+    return split_groups(n_envs, n_groups, lambda share, offset: group_class(share, client=client, seed=100 + offset, **base))
 
 
-def train(cls, client: SimClient, n_envs: int, n_groups: int, rollouts: int, **params):
+def train(cls, client: SimClient, n_envs: int, n_groups: int, rollouts: int, group_class: type = RemoteVecEnv, **params):
     """Train ``cls`` from seed 0 for ``rollouts`` rollouts; return its buffers, parameters and env."""
-    env = grouped_env(client, n_envs, n_groups)
+    env = grouped_env(client, n_envs, n_groups, group_class)
     try:
         model = cls("MlpPolicy", env, seed=0, device="cpu", **params)
         recorder = BufferRecorder()
@@ -73,21 +75,23 @@ def assert_same_training(synchronous, overlapped) -> None:
 
 
 @pytest.mark.parametrize(
-    "algo, n_envs, n_groups, params",
+    "algo, n_envs, n_groups, group_class, params",
     [
-        (PPO, 4, 2, {"n_steps": 48, "batch_size": 64, "n_epochs": 2}),
-        (PPO, 5, 3, {"n_steps": 24, "batch_size": 40, "n_epochs": 1}),
-        (A2C, 1, 1, {"n_steps": 5}),
-        (MaskablePPO, 3, 2, {"n_steps": 32, "batch_size": 32, "n_epochs": 1}),
+        (PPO, 4, 2, RemoteVecEnv, {"n_steps": 48, "batch_size": 64, "n_epochs": 2}),
+        (PPO, 4, 2, EagerRemoteVecEnv, {"n_steps": 48, "batch_size": 64, "n_epochs": 2}),
+        (PPO, 5, 3, EagerRemoteVecEnv, {"n_steps": 24, "batch_size": 40, "n_epochs": 1}),
+        (A2C, 1, 1, EagerRemoteVecEnv, {"n_steps": 5}),
+        (MaskablePPO, 3, 2, RemoteVecEnv, {"n_steps": 32, "batch_size": 32, "n_epochs": 1}),
     ],
-    ids=["ppo-4envs-2groups", "ppo-5envs-3groups", "a2c-1env", "maskable-3envs-2groups"],
+    ids=["ppo-4envs-2groups-threads", "ppo-4envs-2groups-eager", "ppo-5envs-3groups-eager", "a2c-1env-eager",
+         "maskable-3envs-2groups-threads"],
 )
-def test_overlapped_rollouts_fill_the_same_buffer_as_sb3(sim_server, algo, n_envs, n_groups, params):
+def test_overlapped_rollouts_fill_the_same_buffer_as_sb3(sim_server, algo, n_envs, n_groups, group_class, params):
     endpoint, sim_id = sim_server
     rollouts = 3 if algo is A2C else 2
     with SimClient(endpoint, sim_id=sim_id) as client:
-        synchronous = train(algo, client, n_envs, n_groups, rollouts, **params)
-        overlapped = train(overlapped_class(algo), client, n_envs, n_groups, rollouts, **params)
+        synchronous = train(algo, client, n_envs, n_groups, rollouts, RemoteVecEnv, **params)
+        overlapped = train(overlapped_class(algo), client, n_envs, n_groups, rollouts, group_class, **params)
     _, _, model, env = overlapped
     assert can_overlap(model, env)
     assert env.max_in_flight == n_groups  # every group had a step in flight at once
@@ -160,3 +164,40 @@ def test_overlap_groups_split_only_where_every_group_reaches_every_simulator():
     assert overlap_groups(4, n_simulators=2) == 2
     with pytest.raises(ValueError, match=r"1 environment\(s\) cannot be spread over 2 simulator\(s\)"):
         overlap_groups(1, n_simulators=2)
+
+
+def test_an_eager_env_sends_in_step_async_and_steps_like_a_remote_vec_env(sim_server):
+    endpoint, sim_id = sim_server
+    actions = np.random.default_rng(1).integers(0, 4, size=(30, 3))
+    with SimClient(endpoint, sim_id=sim_id) as client:
+        lazy, eager = (cls(3, client=client, obstacles=5, seed=3, max_steps=12) for cls in (RemoteVecEnv, EagerRemoteVecEnv))
+        try:
+            assert sends_on_step_async(eager) and not sends_on_step_async(lazy)
+            assert np.array_equal(lazy.reset(), eager.reset())
+            for row in actions:
+                expected, got = lazy.step(row), eager.step(row)
+                for a, b in zip(expected[:3], got[:3]):
+                    assert np.array_equal(a, b)
+                ends = [[(i["episode"]["r"], i["episode"]["l"]) for i in infos if "episode" in i] for infos in (expected[3], got[3])]
+                assert ends[0] == ends[1]
+            eager.step_async(actions[0])  # sent and never waited for: reset reads and drops it
+            assert eager.reset().shape == (3, 11)
+        finally:
+            lazy.close()
+            eager.close()
+    with pytest.raises(TypeError, match="needs the sessions of a SimClient"):
+        EagerRemoteVecEnv(1, client=InProcessClient(), obstacles=0)
+
+
+def test_sessions_of_one_client_take_their_first_steps_at_once(sim_server):
+    """Threads stepping several sessions of a fresh client declare its step Querier together (a race once)."""
+    endpoint, sim_id = sim_server
+    for _ in range(4):
+        with SimClient(endpoint, sim_id=sim_id) as client:
+            env = grouped_env(client, 4, 4)
+            try:
+                env.reset()
+                obs, rewards, dones, infos = env.step(np.zeros(4, dtype=np.int64))
+                assert obs.shape == (4, 11) and len(infos) == 4
+            finally:
+                env.close()

@@ -4,8 +4,10 @@
 groups' (group 0's first). Stepped as a whole it steps every group at once, like a
 :class:`~trainer.vec_env.RemoteVecEnv` over several sessions. It also lets a caller step one
 group while it works on another: :meth:`GroupedVecEnv.step_group_async` sends a group's
-actions and returns at once (the group's ``step_wait`` runs on a thread of its own, where a
-remote group blocks on its Zenoh reply with the GIL released), and
+actions and returns at once (a group that sends its requests in ``step_async``, an
+:class:`~trainer.eager_vec_env.EagerRemoteVecEnv`, is simply told its actions; any other runs
+its ``step_wait`` on a thread of its own, where a remote group blocks on its Zenoh reply with
+the GIL released), and
 :meth:`GroupedVecEnv.step_group_wait` collects the result. That is what the overlapped rollout
 collector of :mod:`trainer.overlap` needs: the simulator steps one group while the policy
 computes the actions of the other.
@@ -16,13 +18,14 @@ each) per group on the same simulator.
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
+from trainer.eager_vec_env import sends_on_step_async
 from trainer.vec_env import split_envs
 
 
@@ -85,7 +88,8 @@ class GroupedVecEnv(VecEnv):
         self._pool: ThreadPoolExecutor | None = ThreadPoolExecutor(
             max_workers=len(self.groups), thread_name_prefix="covrl-group"
         )
-        self._pending: list[Future | None] = [None] * len(self.groups)
+        self._eager = [sends_on_step_async(group) for group in self.groups]
+        self._pending: list[Callable[[], VecEnvStepReturn] | None] = [None] * len(self.groups)
         self._actions: np.ndarray | None = None
         self.max_in_flight = 0
 
@@ -105,7 +109,10 @@ class GroupedVecEnv(VecEnv):
             raise RuntimeError(f"group {group} is already stepping: call step_group_wait({group}) before stepping it again")
         env = self.groups[group]
         env.step_async(actions)
-        self._pending[group] = self._pool.submit(env.step_wait)
+        if self._eager[group]:  # the requests are sent: step_wait only reads the replies
+            self._pending[group] = env.step_wait
+        else:
+            self._pending[group] = self._pool.submit(env.step_wait).result
         self.max_in_flight = max(self.max_in_flight, sum(p is not None for p in self._pending))
 
     def step_group_wait(self, group: int) -> VecEnvStepReturn:
@@ -119,7 +126,7 @@ class GroupedVecEnv(VecEnv):
         if pending is None:
             raise RuntimeError(f"group {group} is not stepping: call step_group_async({group}, actions) first")
         self._pending[group] = None
-        return pending.result()
+        return pending()
 
     def wait_all(self) -> None:
         """Collect and drop the results of every group still stepping (after an early stop)."""
