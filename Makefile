@@ -30,5 +30,11 @@ test: install
 bench: install
 	$(BIN)/covrl bench all --out BENCHMARKS.md
 
+# Build the image and run docker-compose.yml for real, plain and secure (needs root; installs Docker
+# when missing; about 20 minutes on 2 cores, so not part of `make test`). See docs/deployment.md.
+.PHONY: compose-test
+compose-test:
+	deploy/compose_test.sh
+
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -59,12 +59,19 @@ def read_pip_config(pip_command: list[str]) -> dict[str, list[str]]:
 class LocalIndexServer:
     """Serve local index directories read-only on 127.0.0.1, each under its own URL prefix."""
 
-    def __init__(self) -> None:
-        """Prepare an empty server root (a temporary directory of symbolic links)."""
+    def __init__(self, port: int = 0) -> None:
+        """Prepare an empty server root (a temporary directory of symbolic links) on ``port``.
+
+        :param port: the loopback port (0: any free one). A fixed port keeps the build
+            arguments, and so Docker's layer cache, the same from one build to the next.
+        """
         self._root = tempfile.TemporaryDirectory(prefix="covrl-pip-index-")
         self._count = 0
         handler = functools.partial(_QuietHandler, directory=self._root.name)
-        self._server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+        try:
+            self._server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
+        except OSError as exc:
+            raise SystemExit(f"pip_build_args.py: cannot serve on 127.0.0.1:{port} ({exc}); choose another --port") from exc
 
     def url_for(self, location: str, index: bool) -> str:
         """Return a URL for ``location`` (a web URL is returned as it is; a local one is served).
@@ -125,9 +132,12 @@ def main(argv: list[str] | None = None) -> int:
     """Write the build arguments to ``--out`` and serve the local indexes until stopped."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="file to write NAME=VALUE lines to")
+    parser.add_argument("--port", type=int, default=0, help="loopback port of the index server (default: any free one)")
     parser.add_argument("--pip", default=f"{sys.executable} -m pip", help="pip command (default: %(default)s)")
     args = parser.parse_args(argv)
-    server = LocalIndexServer()
+    if not 0 <= args.port <= 65535:
+        parser.error(f"--port must be in 0..65535, got {args.port}")
+    server = LocalIndexServer(args.port)
     values = build_args(read_pip_config(args.pip.split()), server)
     partial = f"{args.out}.partial"
     with open(partial, "w", encoding="utf-8") as out:
