@@ -28,7 +28,6 @@ import importlib.metadata
 import logging
 import secrets
 import threading
-import time
 from typing import Any, Callable
 
 import numpy as np
@@ -459,11 +458,8 @@ class SimServer:
 
     def _wait_alive(self, client: str, timeout: float) -> bool:
         """Whether ``client``'s liveliness token is seen, waiting up to ``timeout`` seconds for it."""
-        deadline = time.monotonic() + timeout
         with self._handshaken_lock:
-            return self._handshaken_lock.wait_for(
-                lambda: client in self._alive, timeout=max(deadline - time.monotonic(), 0.0)
-            )
+            return self._handshaken_lock.wait_for(lambda: client in self._alive, timeout=timeout)
 
     def _session(self, request: dict[str, Any], op: str) -> Session:
         """The session a reset/step request names, owned by the requesting client."""

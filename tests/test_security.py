@@ -26,6 +26,7 @@ from typing import Any, Callable
 
 import numpy as np
 import pytest
+import zenoh
 
 from conftest import unique_id
 from deploy_helpers import (  # noqa: F401  (fixtures)
@@ -41,11 +42,11 @@ from deploy_helpers import (  # noqa: F401  (fixtures)
 from protocol.client import SimClient, discover_simulators
 from protocol.codec import encode
 from protocol.errors import ProtocolError, SimulatorUnreachable
-from protocol.keys import rpc_queryable, sim_token
+from protocol.keys import rpc_key, rpc_queryable, sim_token
 from protocol.transport import open_zenoh
 
 # How long a rogue's declarations are given to spread through Zenoh before they are judged.
-DECLARATION_SPREAD = 1.0
+DECLARATION_SPREAD = 2.0
 
 # Long enough for an authorised client to find the simulator (well under a second here),
 # and the time a refused client spends trying before it gives up.
@@ -422,13 +423,36 @@ def test_a_forged_reply_is_refused_without_access_control(sim_server, zenoh_sess
             rogue.close()
 
 
-def test_an_impostor_answering_hello_is_refused(sim_server):
+def test_an_impostor_answering_hello_is_refused(sim_server, zenoh_session):
     endpoint, sim_id = sim_server
     rogue = Rogue(open_zenoh(connect=[endpoint]), sim_id, complete=False)
     try:
-        time.sleep(DECLARATION_SPREAD)
+        # Wait until queries routed through the simulator reach the rogue (a loaded machine is slow).
+        probe = zenoh_session(endpoint)
+        wait_until(lambda: (list(probe.get(rpc_key(sim_id, "status"), payload=encode({}), timeout=2.0,
+                                           target=zenoh.QueryTarget.ALL)), rogue.received)[1],
+                   "the rogue's queryable to be reachable", timeout=20)
         with pytest.raises(SimulatorUnreachable) as caught:
             SimClient(endpoint, sim_id=sim_id).close()
         assert "impostor" in caught.value.message and "access control" in caught.value.message
     finally:
         rogue.close()
+
+
+def test_streams_still_reach_watchers_through_the_secure_router(secure_router, tls_material: Path):
+    """Access control lets the simulator see a watcher (its publisher only publishes while one
+    matches) and lets the frames through to a trainer."""
+    from protocol.keys import stream_key
+
+    endpoint, sim_id, tmp = secure_router
+    config = client_config(tmp, tls_material, endpoint, "watcher")
+    with SimClient(None, sim_id=sim_id, zenoh_config=str(config), discover_timeout=DISCOVER) as client:
+        session = client.create(num_envs=1)
+        frames: list[bytes] = []
+        subscriber = client._zenoh.declare_subscriber(
+            stream_key(sim_id, session.stream), lambda sample: frames.append(sample.payload.to_bytes())
+        )
+        try:
+            wait_until(lambda: (session.reset(), frames)[1], "a frame through the secure router", timeout=15)
+        finally:
+            subscriber.undeclare()
