@@ -58,10 +58,11 @@ services:
         - >-
           covrl sim list --zenoh-config "$$COVRL_ZENOH_CONFIG" --connect "$$COVRL_CONNECT"
           | grep -q "^sim-$$(hostname) "
+      # Generous timeout and start period: on a busy 2-core host a Python start alone took 20-30 s.
       interval: 15s
-      timeout: 10s
+      timeout: 60s
       retries: 3
-      start_period: 30s
+      start_period: 180s
 
   trainer:
     <<: *covrl
@@ -99,9 +100,9 @@ services:
       # Healthy once this run's directory holds its settings (written when training starts).
       test: ["CMD-SHELL", "test -f \"$$(cat /tmp/covrl-run)/settings.json\""]
       interval: 30s
-      timeout: 5s
+      timeout: 30s
       retries: 3
-      start_period: 60s
+      start_period: 180s
 
 volumes:
   runs:
