@@ -26,7 +26,6 @@ from typing import Any, Callable
 
 import numpy as np
 import pytest
-import zenoh
 
 from conftest import unique_id
 from deploy_helpers import (  # noqa: F401  (fixtures)
@@ -42,11 +41,13 @@ from deploy_helpers import (  # noqa: F401  (fixtures)
 from protocol.client import SimClient, discover_simulators
 from protocol.codec import encode
 from protocol.errors import ProtocolError, SimulatorUnreachable
-from protocol.keys import rpc_key, rpc_queryable, sim_token
+from protocol.keys import rpc_queryable, sim_token
 from protocol.transport import open_zenoh
 
 # How long a rogue's declarations are given to spread through Zenoh before they are judged.
 DECLARATION_SPREAD = 2.0
+# Clients opened one after another until one knows of the rogue's queryable at its hello.
+IMPOSTOR_ATTEMPTS = 10
 
 # Long enough for an authorised client to find the simulator (well under a second here),
 # and the time a refused client spends trying before it gives up.
@@ -423,18 +424,27 @@ def test_a_forged_reply_is_refused_without_access_control(sim_server, zenoh_sess
             rogue.close()
 
 
-def test_an_impostor_answering_hello_is_refused(sim_server, zenoh_session):
+def test_an_impostor_answering_hello_is_refused(sim_server):
+    """A client that already knows of the rogue's queryable when it says hello refuses both;
+    one that does not yet (in peer mode the declaration may trail the simulator's token) pins
+    the real simulator, never the rogue."""
     endpoint, sim_id = sim_server
     rogue = Rogue(open_zenoh(connect=[endpoint]), sim_id, complete=False)
+    rogue_zid = str(rogue.zsession.zid())
     try:
-        # Wait until queries routed through the simulator reach the rogue (a loaded machine is slow).
-        probe = zenoh_session(endpoint)
-        wait_until(lambda: (list(probe.get(rpc_key(sim_id, "status"), payload=encode({}), timeout=2.0,
-                                           target=zenoh.QueryTarget.ALL)), rogue.received)[1],
-                   "the rogue's queryable to be reachable", timeout=20)
-        with pytest.raises(SimulatorUnreachable) as caught:
-            SimClient(endpoint, sim_id=sim_id).close()
-        assert "impostor" in caught.value.message and "access control" in caught.value.message
+        refusal = None
+        for _ in range(IMPOSTOR_ATTEMPTS):
+            try:
+                client = SimClient(endpoint, sim_id=sim_id)
+            except SimulatorUnreachable as exc:
+                refusal = exc
+                break
+            with client:
+                assert client._sim_zid is not None and client._sim_zid != rogue_zid
+                use_a_session(client)
+            time.sleep(0.5)
+        assert refusal is not None, f"no client saw the impostor in {IMPOSTOR_ATTEMPTS} attempts"
+        assert "impostor" in refusal.message and "access control" in refusal.message
     finally:
         rogue.close()
 
