@@ -272,3 +272,5 @@ def test_vector_env_answers_the_calls_libraries_make(sim_server):
             env.get_attr("seed")
         with pytest.raises(AttributeError, match="cannot set"):
             env.set_attr("render_mode", ["rgb_array"] * 2)
+    with pytest.raises(ValueError, match="batched vector env does not render"):
+        gym.make_vec(ENV_ID, num_envs=2, connect=endpoint, sim_id=sim_id, render_mode="rgb_array")

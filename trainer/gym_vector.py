@@ -67,6 +67,7 @@ class CoverageVectorEnv(VectorEnv):
     :param clients: several open clients, one per simulator, to split the environments over.
     :param completable: redraw random layouts until every free cell is coverable.
     :param initial_coverage: ``"start"`` (the paper) or ``"window"``.
+    :param render_mode: must be ``None``: the batched env draws nothing (single envs do).
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -88,9 +89,15 @@ class CoverageVectorEnv(VectorEnv):
         clients: Sequence[SimClient] | None = None,
         completable: bool = False,
         initial_coverage: str = "start",
+        render_mode: str | None = None,
     ) -> None:
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if render_mode is not None:
+            raise ValueError(
+                f"the batched vector env does not render (render_mode {render_mode!r}); render single envs "
+                "(gymnasium.make(..., render_mode=...)) or use make_vec(..., vectorization_mode='sync')"
+            )
         if clients is not None and (client is not None or connect is not None):
             raise ValueError("pass clients alone: with clients, connect and client have no use")
         resources = EnvResources(connect, sim_id, client) if clients is None else None
