@@ -149,6 +149,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("gae_0.95", "gae_lambda 0.95 instead of 1.0", overrides={"gae_lambda": 0.95}),
     Condition("n_steps_32", "n_steps 32 instead of 5", overrides={"n_steps": 32}),
     Condition("lr_1e-4", "learning_rate 1e-4 instead of 7e-4", overrides={"learning_rate": 1e-4}),
+    Condition("n_envs_16_lr_2.8e-3", "16 environments, learning_rate 4 x 7e-4", n_envs=16, overrides={"learning_rate": 2.8e-3}),
 ]}
 
 
@@ -278,8 +279,9 @@ def table(rows: list[dict[str, Any]]) -> str:
         "| condition | steps | seeds | success sampled % | success argmax % | mean steps sampled | state dependence | entropy | explained var. | min/run |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    latest = {(row["condition"], row["steps"], row["seed"]): row for row in rows}  # a run repeated: its last row
     groups: dict[tuple[str, int], list[dict[str, Any]]] = {}
-    for row in rows:
+    for row in latest.values():
         groups.setdefault((row["condition"], row["steps"]), []).append(row)
     for (name, steps), group in groups.items():
         pick = lambda key: np.array([r[key] for r in group], dtype=float)  # noqa: E731
