@@ -105,6 +105,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "(same --sim; a new local one without --connect) and continue training")
     parser.add_argument("--reconnect-timeout", type=float, default=120.0, metavar="S",
                         help="seconds to wait for a simulator with --reconnect before stopping (default 120)")
+    parser.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True,
+                        help="overlapped rollouts: the simulator steps one group of environments while the policy "
+                        "acts for another, the same training as the synchronous loop (default: on; --no-overlap: off)")
     parser.add_argument("--eval-scenarios", metavar="FILE",
                         help="evaluate the policy on these layouts every --eval-every steps, as covrl eval does "
                         "(eval/* in TensorBoard), and keep the best model as best_model.zip")
@@ -265,5 +268,6 @@ def main(args: argparse.Namespace) -> int:
             reconnect_timeout=args.reconnect_timeout,
             eval_scenarios=args.eval_scenarios,
             eval_every=args.eval_every,
+            overlap=args.overlap,
         ),
     )

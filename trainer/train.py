@@ -45,7 +45,10 @@ from covrl.files import write_atomic
 from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint
 from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
 from trainer.local_sim import LocalSimulator, SimulatorStartError
+from trainer.eager_vec_env import EagerRemoteVecEnv
+from trainer.grouped_vec_env import split_groups
 from trainer.memory import AGENT_SIDE_OBSERVATIONS, simulator_settings
+from trainer.overlap import overlap_groups, overlapped_class
 from trainer.periodic_eval import evaluation_callbacks
 from trainer.remote_env import env_settings
 from trainer.training_log import training_logger
@@ -252,6 +255,7 @@ def open_simulators(
     env_kwargs: dict[str, Any],
     timeout: float = 5.0,
     verbose: int = 1,
+    overlap: bool = False,
 ) -> Simulators:
     """
     Start a local simulator (when neither ``connect`` nor ``zenoh_config`` says where simulators
@@ -266,6 +270,8 @@ def open_simulators(
     ``paper`` observation too). Other presets are the simulator's own and pass through.
 
     :param timeout: seconds to wait for each simulator to appear.
+    :param overlap: split the environments into groups (:func:`trainer.overlap.overlap_groups`,
+        one session per group and simulator) for overlapped rollouts; False: one RemoteVecEnv.
     :return: everything opened (the caller closes it).
     :raises UsageError: ``n_envs`` is fewer than the simulators.
     :raises protocol.errors.SimulatorUnreachable: when a simulator is not found.
@@ -283,10 +289,14 @@ def open_simulators(
         n_envs = n_envs or len(clients)
         if n_envs < len(clients):
             raise UsageError(f"--n-envs {n_envs} is fewer than the {len(clients)} simulators to use")
-        env = RemoteVecEnv(n_envs, clients=clients, **simulator_settings(env_kwargs))
-        observation = env_kwargs.get("observation", "paper")
-        if observation in ("paper", *AGENT_SIDE_OBSERVATIONS):
-            env = RobotMemoryVecEnv(env, observation)
+        settings, observation = simulator_settings(env_kwargs), env_kwargs.get("observation", "paper")
+
+        def make_env(share: int, offset: int) -> VecEnv:  # environments offset.. of the run
+            seed = None if settings["seed"] is None else settings["seed"] + offset
+            remote = (EagerRemoteVecEnv if overlap else RemoteVecEnv)(share, clients=clients, **{**settings, "seed": seed})
+            return RobotMemoryVecEnv(remote, observation) if observation in ("paper", *AGENT_SIDE_OBSERVATIONS) else remote
+
+        env = split_groups(n_envs, overlap_groups(n_envs, len(clients)), make_env) if overlap else make_env(n_envs, 0)
         stack.callback(env.close)
         return Simulators(endpoint, clients, env, local, stack.pop_all())
 
@@ -335,6 +345,7 @@ def run_training(
     verbose: int = 1,
     eval_scenarios: str | Path | None = None,
     eval_every: int | None = None,
+    overlap: bool = True,
 ) -> TrainResult:
     """
     Train PPO or A2C on the coverage task (the paper's setup by default) and save the results.
@@ -376,6 +387,9 @@ def run_training(
     :param eval_scenarios: a scenario file to evaluate the policy on every ``eval_every`` steps
         (as ``covrl eval`` does); the best model so far is saved as ``best_model.zip``.
     :param eval_every: steps between evaluations (default: ``save_every``).
+    :param overlap: overlapped rollouts (:mod:`trainer.overlap`: the simulator steps one group of
+        environments while the policy acts for another; the same training as SB3's loop); False:
+        SB3's synchronous loop.
     :return: where things went and the statistics of the last 100 episodes.
     :raises UsageError: invalid or contradictory arguments.
     :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved; with
@@ -449,7 +463,7 @@ def run_training(
     with contextlib.ExitStack() as stack:
         # 2. The simulators (a local child process unless one was named) and 3. the environments.
         def open_sims(timeout: float = 5.0) -> Simulators:
-            return open_simulators(connect, sim_ids, all_sims, zenoh_config, n_envs, env_kwargs, timeout, verbose)
+            return open_simulators(connect, sim_ids, all_sims, zenoh_config, n_envs, env_kwargs, timeout, verbose, overlap)
 
         sims = open_sims()
         stack.callback(lambda: sims.close())  # the current ones, after any reconnect
@@ -460,7 +474,7 @@ def run_training(
             _say(verbose, f"{n_envs} environments over simulators {', '.join(c.sim_id for c in sims.clients)}")
 
         # 3. The model.
-        cls = algorithm_class(algo)
+        cls = overlapped_class(algorithm_class(algo))  # SB3's own loop on an ungrouped env (--no-overlap)
         if resume is not None:
             model = load_on(cls, resume, sims.env, device)
             if seed is not None:
