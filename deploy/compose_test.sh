@@ -12,7 +12,8 @@
 # docker.io, docker-compose and debootstrap when missing and starts dockerd when none runs).
 #
 # Settings: COMPOSE_TEST_STEPS (training steps, default 4096), COMPOSE_TEST_SECURE=0 skips the
-# secure set-up, BASE_IMAGE (default covrl-base:<release>), PYTHON (default python3).
+# secure set-up, BASE_IMAGE (default covrl-base:<release>), PYTHON (default python3),
+# COMPOSE_TEST_INDEX_PORT (loopback port serving local pip indexes to the build, default 38741).
 set -euo pipefail
 
 here=$(cd "$(dirname "$0")" && pwd)
@@ -82,12 +83,13 @@ need_tools() {
 
 build_image() {
     local args_file=$work/build-args build_args=()
-    "$python" "$here/pip_build_args.py" --out "$args_file" &
+    # A fixed port keeps the build arguments, and so the cached torch layer, from build to build.
+    "$python" "$here/pip_build_args.py" --port "${COMPOSE_TEST_INDEX_PORT:-38741}" --out "$args_file" &
     index_server_pid=$!
     for _ in $(seq 120); do [ -f "$args_file" ] && break; kill -0 "$index_server_pid" 2>/dev/null || break; sleep 0.5; done
     [ -f "$args_file" ] || die "pip_build_args.py wrote no build arguments"
     while IFS= read -r line; do build_args+=(--build-arg "$line"); done <"$args_file"
-    DOCKER_BUILDKIT=0 docker build --network host --build-arg "BASE_IMAGE=$base" "${build_args[@]}" \
+    DOCKER_BUILDKIT=0 docker build --force-rm --network host --build-arg "BASE_IMAGE=$base" "${build_args[@]}" \
         -t "covrl:$tag" "$repo" >"$work/build.log" 2>&1 || { tail -n 30 "$work/build.log" >&2; die "docker build failed"; }
     kill "$index_server_pid" && wait "$index_server_pid" 2>/dev/null || true
     index_server_pid=""
