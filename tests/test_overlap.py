@@ -201,3 +201,16 @@ def test_sessions_of_one_client_take_their_first_steps_at_once(sim_server):
                 assert obs.shape == (4, 11) and len(infos) == 4
             finally:
                 env.close()
+
+
+def test_covrl_train_overlaps_by_default_and_not_with_no_overlap(tmp_path, sim_server):
+    from covrl.cli import build_parser
+    from trainer.train import run_training
+
+    parser = build_parser()
+    assert parser.parse_args(["train", "--algo", "ppo"]).overlap is True
+    assert parser.parse_args(["train", "--algo", "ppo", "--no-overlap"]).overlap is False
+    endpoint, sim_id = sim_server
+    result = run_training(algo="ppo", steps=64, n_envs=2, connect=endpoint, sim_id=sim_id, seed=0, out=tmp_path / "run",
+                          overrides=["n_steps=32", "batch_size=64", "n_epochs=1"], verbose=0)  # fmt: skip
+    assert result.num_timesteps == 64 and result.model_path.is_file()
