@@ -180,7 +180,7 @@ def test_simulator_listening_with_tls_and_users(covrl_process, tls_material: Pat
             time.sleep(DECLARATION_SPREAD)
             with SimClient(None, sim_id=sim_id, zenoh_config=str(config), discover_timeout=DISCOVER) as victim:
                 use_a_session(victim)
-                assert discover_simulators(victim._zenoh) == [sim_id]
+                assert discover_simulators(victim._zenoh, timeout=DISCOVER) == [sim_id]
             assert rogue.received == []
         finally:
             rogue.close()
@@ -389,7 +389,7 @@ def test_a_trainer_cannot_hijack_sessions_through_the_secure_router(secure_route
         with SimClient(None, sim_id=sim_id, zenoh_config=str(victim_config), discover_timeout=DISCOVER) as victim:
             use_a_session(victim)
             assert victim.refused_replies == 0  # the forged replies never even arrived
-            assert discover_simulators(victim._zenoh) == [sim_id]  # the fake token is not forwarded
+            assert discover_simulators(victim._zenoh, timeout=DISCOVER) == [sim_id]  # the fake token is not forwarded
         assert rogue.received == []
     finally:
         rogue.close()
@@ -406,7 +406,7 @@ def test_the_simulator_user_may_serve_through_the_secure_router(secure_router, t
     try:
         victim_config = client_config(tmp, tls_material, endpoint, "lister-of-sims")
         with SimClient(None, sim_id=sim_id, zenoh_config=str(victim_config), discover_timeout=DISCOVER) as client:
-            wait_until(lambda: second.fake_sim in discover_simulators(client._zenoh), "the second simulator's token", timeout=10)
+            wait_until(lambda: second.fake_sim in discover_simulators(client._zenoh, timeout=DISCOVER), "the second simulator's token", timeout=10)
     finally:
         second.close()
 
