@@ -333,7 +333,9 @@ class SimClient:
     def _from_simulator(self, reply: zenoh.Reply, op: str) -> bool:
         """Whether ``reply`` comes from the simulator that answered hello (else it is dropped).
 
-        Zenoh's own err replies (a timeout) carry no replier id and are kept.
+        Err replies that carry no replier id are kept (Zenoh's own); a timeout that Zenoh
+        attributes to another session is dropped too, and the request then ends as "no reply"
+        (a :class:`RequestTimeout` all the same).
         """
         replier = _replier(reply)
         if self._sim_zid is None or replier == self._sim_zid or (replier is None and reply.ok is None):
