@@ -102,9 +102,12 @@ def test_ppo_run_with_a_local_simulator_then_resume(tmp_path):
     assert settings["hyperparams"]["n_steps"] == 128 and settings["hyperparams"]["vf_coef"] == 0.05
     assert model.n_steps == 128 and model.vf_coef == 0.05
 
+    first = read_settings(run / "checkpoints" / "step_000001536.zip")
+    assert first["train_seconds"] > 0 and first["training"]["ep_len_mean"] > 0  # RESULTS.md's columns
     resumed = covrl_train("--resume", str(run / "checkpoints" / "step_000001536.zip"), "--steps", "2048")
     assert resumed.returncode == 0, resumed.stderr
     assert read_settings(run / "model.zip")["num_timesteps"] == 2048
+    assert read_settings(run / "model.zip")["train_seconds"] > first["train_seconds"]  # adds up over resumes
     assert (run / "checkpoints" / "step_000002048.zip").is_file()
     assert len(list((run / "tb").glob("events.out.tfevents.*"))) == 2  # same run directory, continued
 

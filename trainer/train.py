@@ -486,7 +486,12 @@ def run_training(
         model.set_logger(training_logger(run_dir, verbose))
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
 
+        seconds_before = float(stored.get("train_seconds", 0.0)) if resume is not None else 0.0
+        learning_since = time.time()
+
         def save(name: str, path: Path | None = None) -> Path:
+            # Wall time of the whole run, over every resumed part (RESULTS.md reports it).
+            settings["train_seconds"] = round(seconds_before + time.time() - learning_since, 1)
             return save_checkpoint(model, path or run_dir / "checkpoints" / f"{name}.zip", settings)
 
         # 4. Learn; save whatever happens.
