@@ -253,7 +253,7 @@ class PolicyAgent(Agent):
             self.memory.step(self._last[going], obs[going], going)
             self._fresh[:] = False
             if self.policy_observation != "paper":
-                obs = self.memory.egocentric()
+                obs = self.memory.observe(self.policy_observation)
             if self._masked:
                 kwargs["action_masks"] = self.memory.action_mask()
         elif self._masked and "action_mask" in info:

@@ -42,14 +42,15 @@ from typing import Any, Sequence
 import gymnasium as gym
 import numpy as np
 
+from agents.local_window import LOCAL_SIZE, local_window
 from protocol.errors import ProtocolError
 from sim_server.layouts import MOVES
 from sim_server.observations import OBSERVATIONS
 from sim_server.physics import RAY_DIRECTIONS
 from trainer.spaces import to_gym_space
 
-#: Observation presets this module computes from the paper's observation.
-AGENT_SIDE_OBSERVATIONS = ("egocentric",)
+#: Observation presets this module computes from the paper's observation (``local``: :mod:`agents.local_window`).
+AGENT_SIDE_OBSERVATIONS = ("egocentric", "local")
 #: Length of the paper observation: x, y, eight rays, covered.
 PAPER_SIZE = 11
 PAPER_RAYS = slice(2, 10)
@@ -119,12 +120,21 @@ class RobotMemory:
             return np.zeros((0, 3 * (2 * self.height - 1) * (2 * self.width - 1)), dtype=np.float32)
         return self._egocentric.build(self, index)
 
+    def observe(self, observation: str, index: np.ndarray | Sequence[int] | None = None) -> np.ndarray:
+        """The ``observation`` (one of :data:`AGENT_SIDE_OBSERVATIONS`) of robots ``index`` (all when None), ``(k, n)`` float32."""
+        if observation == "local":
+            index = self._index(index)
+            return local_window(self.position[index], self.covered_grid[index], self.seen_obstacles[index])
+        return self.egocentric(index)
+
     def action_mask(self, index: np.ndarray | Sequence[int] | None = None) -> np.ndarray:
         """Moves not known to hit an obstacle, ``(k, 4)`` bool: the protocol's ``action_mask``."""
         return self.rays[self._index(index)][:, _RAY_OF_ACTION] == 0
 
     def observation_space(self, observation: str = "egocentric") -> gym.spaces.Box:
-        """The gymnasium space of the ``egocentric`` (or ``paper``) observation on this grid."""
+        """The gymnasium space of the ``egocentric``, ``local`` (the same on every grid) or ``paper`` observation on this grid."""
+        if observation == "local":
+            return gym.spaces.Box(-1.0, 1.0, (LOCAL_SIZE,), dtype=np.float32)
         return to_gym_space(OBSERVATIONS[observation].space(self.settings))
 
     # ------------------------------------------------------------------ updates
@@ -297,7 +307,7 @@ class RobotMemoryEnv(gym.Wrapper):
     ) -> None:
         super().__init__(env)
         if observation not in ("paper", *AGENT_SIDE_OBSERVATIONS):
-            raise ValueError(f"observation {observation!r} is not computed agent-side; choose paper or egocentric")
+            raise ValueError(f"observation {observation!r} is not computed agent-side; choose paper, egocentric or local")
         check_paper_space(env.observation_space, "the environment")
         base = env.unwrapped
         self.memory = RobotMemory(
@@ -331,4 +341,4 @@ class RobotMemoryEnv(gym.Wrapper):
     def _observe(self, obs: np.ndarray) -> np.ndarray:
         if self.observation == "paper":
             return obs
-        return self.memory.egocentric()[0]
+        return self.memory.observe(self.observation)[0]

@@ -334,7 +334,7 @@ class RobotMemoryVecEnv(VecEnvWrapper):
         initial_coverage: str | None = None,
     ) -> None:
         if observation not in ("paper", *AGENT_SIDE_OBSERVATIONS):
-            raise ValueError(f"observation {observation!r} is not computed agent-side; choose paper or egocentric")
+            raise ValueError(f"observation {observation!r} is not computed agent-side; choose paper, egocentric or local")
         check_paper_space(venv.observation_space, "the vectorized environment")
         self.memory = RobotMemory(
             venv.num_envs,
@@ -376,7 +376,7 @@ class RobotMemoryVecEnv(VecEnvWrapper):
                 last[i] = infos[i]["terminal_observation"]
             self.memory.step(self._actions, last)
             if done.size:
-                ended = self.memory.egocentric(done)
+                ended = self.memory.observe(self.observation, done)
                 for k, i in enumerate(done):
                     infos[i]["terminal_observation"] = ended[k]
                 self.memory.reset(obs[done], done)
@@ -406,4 +406,4 @@ class RobotMemoryVecEnv(VecEnvWrapper):
     def _observe(self, obs: np.ndarray) -> np.ndarray:
         if self.observation == "paper":
             return obs
-        return self.memory.egocentric()
+        return self.memory.observe(self.observation)
