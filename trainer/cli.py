@@ -161,7 +161,29 @@ def _register_imitate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--init", metavar="CHECKPOINT",
                         help="go on from an earlier covrl imitate checkpoint: its policy and hyperparameters, "
                         "every round played by the policy")
+    parser.add_argument("--observation", choices=["egocentric", "local"], default="egocentric",
+                        help="the policy's observation: egocentric (the grid's size) or local (the same size on every "
+                        "grid, agents/local_window.py) (default %(default)s)")
+    parser.add_argument("--sizes", type=_sizes, default=[], metavar="S,S,...",
+                        help="with --observation local: square grid sides to train on together, e.g. 9,12,16 "
+                        "(--width/--height are then ignored)")
+    parser.add_argument("--density", type=_density, metavar="LOW-HIGH",
+                        help="with --sizes: obstacle fraction of the grid's cells, drawn per layout, e.g. 0-0.12")
     parser.set_defaults(func=imitate_main)  # fmt: skip
+
+
+def _sizes(text: str) -> list[int]:
+    """``9,12,16`` -> ``[9, 12, 16]`` (grid sides)."""
+    return [_grid_size(part) for part in text.split(",") if part.strip()]
+
+
+def _density(text: str) -> tuple[float, float]:
+    """``0-0.12`` -> ``(0.0, 0.12)``; ``0.1`` -> ``(0.1, 0.1)``."""
+    try:
+        low, _, high = text.partition("-")
+        return float(low), float(high or low)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LOW-HIGH fractions such as 0-0.12, got {text!r}") from None
 
 
 def imitate_main(args: argparse.Namespace) -> int:
@@ -198,6 +220,9 @@ def imitate_main(args: argparse.Namespace) -> int:
             width=args.width,
             height=args.height,
             sample=args.sample,
+            observation=args.observation,
+            sizes=args.sizes,
+            density=args.density,
         ),
     )
 

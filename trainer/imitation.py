@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from covrl.files import write_atomic
+from agents.local_window import QUANTUM
 from evaluation.bitgrid import bit_grid
 from evaluation.planner import RolloutPlanner
 from evaluation.robot_map import RobotMap
@@ -97,9 +98,11 @@ class RolloutTeacher:
         layouts that fit what it has seen ("learning by cheating", Chen et al., 2019).
     """
 
-    def __init__(self, width: int, height: int, privileged: bool = False) -> None:
+    def __init__(self, width: int, height: int, privileged: bool = False, from_memory: bool = False) -> None:
         self.width, self.height = width, height
         self.privileged = privileged
+        #: read the map from the environment's robot memories (observations that do not hold it, e.g. ``local``)
+        self.from_memory = from_memory
         self.grid = bit_grid(width, height)
         self.planner = RolloutPlanner(self.grid)
 
@@ -109,6 +112,19 @@ class RolloutTeacher:
         :param layouts: the Scenario map of each observation's episode (needed when privileged).
         """
         position, covered, obstacles = egocentric_memory(obs, self.width, self.height)
+        return self.best_moves_on(position, covered, obstacles, layouts)
+
+    def label(self, env: Any, obs: np.ndarray) -> np.ndarray:
+        """The best moves in ``env``'s current states, read from ``obs`` or from its robots' memories (``from_memory``)."""
+        if not self.from_memory:
+            return self.best_moves(obs, env.scenarios)
+        memory = env.memory  # a trainer.vec_env.RobotMemoryVecEnv's
+        return self.best_moves_on(memory.position, memory.covered_grid, memory.seen_obstacles, env.scenarios)
+
+    def best_moves_on(
+        self, position: np.ndarray, covered: np.ndarray, obstacles: np.ndarray, layouts: list[dict[str, Any] | None] | None = None
+    ) -> np.ndarray:
+        """:meth:`best_moves` on robot maps: cells ``(k, 2)``, covered cells and seen obstacles ``(k, height, width)``."""
         if self.privileged:
             if layouts is None or any(layout is None for layout in layouts):
                 raise ValueError("a privileged teacher needs the layout of every episode")
@@ -145,6 +161,9 @@ def run_imitation(
     width: int = 9,
     height: int = 9,
     verbose: int = 1,
+    observation: str = "egocentric",
+    sizes: list[int] | tuple[int, ...] = (),
+    density: tuple[float, float] | None = None,
 ) -> ImitationResult:
     """
     Train a MaskablePPO policy by DAgger on the ``rollout`` planner (see the module docstring).
@@ -176,6 +195,14 @@ def run_imitation(
     :param width: grid width in cells.
     :param height: grid height in cells.
     :param verbose: 1 prints one line per round, 0 nothing.
+    :param observation: the student's observation: ``"egocentric"`` (the grid's size) or ``"local"``
+        (:mod:`agents.local_window`, the same size on every grid; the teacher then reads the
+        robots' memories).
+    :param sizes: square grid sides to train on together (``local`` only; ``width``/``height``
+        are then ignored): every round plays ``n_envs`` environments of each size, on one
+        simulator, ``steps`` split evenly between them.
+    :param density: with ``sizes``, the fraction of a grid's cells that are obstacles, ``(low,
+        high)``, drawn per layout (instead of ``obstacles``).
     :raises UsageError: invalid arguments, or an ``out`` that already holds a run.
     """
     if teacher_name not in TEACHERS:
@@ -184,13 +211,24 @@ def run_imitation(
         raise UsageError(f"--noise {noise}: expected a probability in [0, 1]")
     if steps < 1 or rounds < 1 or n_envs < 1 or epochs < 1 or batch_size < 1 or learning_rate <= 0:
         raise UsageError("--steps, --rounds, --n-envs, --epochs, --batch-size and --lr must be positive")
-    if steps < rounds * n_envs:
-        raise UsageError(f"--steps {steps} is less than one step per environment and round ({rounds} x {n_envs})")
+    if observation not in ("egocentric", "local"):
+        raise UsageError(f"--observation {observation!r}: choose egocentric or local")
+    if sizes and observation != "local":
+        raise UsageError("--sizes needs --observation local: the egocentric observation's size is the grid's")
+    worlds = max(1, len(sizes))
+    if steps < rounds * n_envs * worlds:
+        raise UsageError(f"--steps {steps} is less than one step per environment and round ({rounds} x {n_envs} x {worlds})")
     obstacles = list(obstacles) if isinstance(obstacles, (list, tuple)) else obstacles
     if not (2 <= width <= 64 and 2 <= height <= 64):
         raise UsageError(f"--width {width} --height {height}: grid sides must be 2..64 cells")
     check_not_env_settings(overrides)
-    env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation="egocentric", width=width, height=height)
+    env_kwargs = env_settings(obstacles=obstacles, seed=seed, observation=observation, width=width, height=height)
+    world_kwargs = [
+        env_settings(obstacles=_obstacle_range(size, density) if density else obstacles, observation=observation,
+                     seed=None if seed is None else seed + 1000 * number, width=size, height=size)
+        for number, size in enumerate(sizes)
+    ] or [env_kwargs]  # fmt: skip
+    env_kwargs = world_kwargs[0]
     start_from: dict[str, Any] = {}
     if init is not None:
         if config is not None or overrides:
@@ -199,8 +237,8 @@ def run_imitation(
             start_from = read_settings(init)
         except ValueError as exc:
             raise UsageError(f"--init: {exc}") from None
-        if start_from.get("algo") != "maskable_ppo" or start_from["env"].get("observation") != "egocentric":
-            raise UsageError(f"--init {init}: not a MaskablePPO policy on the egocentric observation")
+        if start_from.get("algo") != "maskable_ppo" or start_from["env"].get("observation") != observation:
+            raise UsageError(f"--init {init}: not a MaskablePPO policy on the {observation} observation")
         hyperparams = start_from["hyperparams"]
     else:
         hyperparams = resolve_hyperparams("maskable_ppo", config, overrides)
@@ -210,7 +248,8 @@ def run_imitation(
     sim_ids = [sim_id] if isinstance(sim_id, str) else list(sim_id or [])
     imitation = {"teacher": teacher_name, "steps": steps, "rounds": rounds, "epochs": epochs, "noise": noise,
                  "batch_size": batch_size, "learning_rate": learning_rate,
-                 "init": None if init is None else str(init), "sample": sample}  # fmt: skip
+                 "init": None if init is None else str(init), "sample": sample,
+                 "sizes": list(sizes), "density": None if density is None else list(density)}  # fmt: skip
     if start_from:
         imitation["before"] = start_from.get("imitation")
     settings: dict[str, Any] = {
@@ -231,7 +270,13 @@ def run_imitation(
     with contextlib.ExitStack() as stack:
         sims = open_simulators(connect, sim_ids, False, zenoh_config, n_envs, env_kwargs, 5.0, verbose)
         stack.callback(sims.close)
-        env = sims.env
+        envs = [sims.env]
+        for more in world_kwargs[1:]:  # the other sizes: more sessions on the same simulators
+            other = open_simulators(sims.endpoint, [client.sim_id for client in sims.clients], False, zenoh_config,
+                                    n_envs, more, 5.0, 0)  # fmt: skip
+            stack.callback(other.close)
+            envs.append(other.env)
+        env = envs[0]
         settings["n_envs"] = env.num_envs
         settings["simulators"] = [client.hello.get("simulator", {}) for client in sims.clients]
         cls = algorithm_class("maskable_ppo")
@@ -242,15 +287,20 @@ def run_imitation(
         # Step counts go on from the checkpoint's: covrl train --resume continues from here.
         started_at = int(model.num_timesteps) if init is not None else 0
         settings["total_steps"] = started_at + steps
-        teacher = RolloutTeacher(int(env_kwargs["width"]), int(env_kwargs["height"]), privileged=teacher_name == "privileged")
-        fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed)
+        teachers = [
+            RolloutTeacher(int(kwargs["width"]), int(kwargs["height"]), teacher_name == "privileged", observation == "local")
+            for kwargs in world_kwargs
+        ]
+        quantum = QUANTUM if observation == "local" else 1.0
+        fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed, quantum)
         rng = np.random.default_rng(seed)
         run_dir.mkdir(parents=True, exist_ok=True)
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
 
         started, played, history = time.time(), started_at, []
-        obs = env.reset()
-        per_round = [steps // rounds // env.num_envs + (1 if r < steps // env.num_envs % rounds else 0) for r in range(rounds)]
+        obs = [one.reset() for one in envs]
+        per_env = steps // worlds // env.num_envs
+        per_round = [per_env // rounds + (1 if r < per_env % rounds else 0) for r in range(rounds)]
 
         def save(name: str, path: Path | None = None) -> Path:
             model.num_timesteps = played
@@ -260,10 +310,14 @@ def run_imitation(
         for number, length in enumerate(per_round):
             try:
                 student = None if number == 0 and init is None else (fit.sample if sample else fit.act)
-                obs, stats = _play(env, obs, length, teacher, student, fit, rng, noise)
+                parts = []
+                for number_of_world, (one, teacher) in enumerate(zip(envs, teachers)):
+                    obs[number_of_world], part = _play(one, obs[number_of_world], length, teacher, student, fit, rng, noise)
+                    parts.append(part)
+                stats = _merge_worlds(parts, sizes)
                 for _ in range(epochs):
                     fit.epoch()
-                played += length * env.num_envs
+                played += length * env.num_envs * worlds
                 stats["states"] = float(len(fit))
                 stats["steps"] = float(played)
                 history.append(stats)
@@ -298,6 +352,34 @@ def run_imitation(
     return result
 
 
+def _obstacle_range(size: int, density: tuple[float, float]) -> list[int]:
+    """Obstacle counts ``[low, high]`` on a ``size x size`` grid for the fractions ``density``."""
+    low, high = density
+    if not 0 <= low <= high < 1:
+        raise UsageError(f"--density {low}-{high}: expected fractions 0 <= low <= high < 1")
+    return [round(low * size * size), round(high * size * size)]
+
+
+def _merge_worlds(parts: list[dict[str, float]], sizes: list[int] | tuple[int, ...]) -> dict[str, float]:
+    """One round's statistics over the grid sizes played: overall (episodes weighed by size) and per size (``success_16``)."""
+    if len(parts) == 1:
+        return parts[0]
+    episodes = np.array([part["episodes"] for part in parts])
+    merged = {
+        "agreement": float(np.mean([part["agreement"] for part in parts])),
+        "episodes": float(episodes.sum()),
+        "new_states": float(sum(part["new_states"] for part in parts)),
+    }
+    for key in ("success", "length"):
+        values = np.array([part[key] for part in parts])
+        ended = episodes > 0
+        merged[key] = float(np.average(values[ended], weights=episodes[ended])) if ended.any() else float("nan")
+    for size, part in zip(sizes, parts):
+        for key in ("agreement", "success", "length"):
+            merged[f"{key}_{size}"] = part[key]
+    return merged
+
+
 def _play(
     env: Any,
     obs: np.ndarray,
@@ -318,7 +400,7 @@ def _play(
     trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     for _ in range(length):
         masks = env.action_masks()
-        labels = teacher.best_moves(obs, env.scenarios)
+        labels = teacher.label(env, obs)
         if student is None:
             choices = np.where((rng.random(n) < noise)[:, None], masks, labels)
             actions = np.array([rng.choice(np.flatnonzero(row)) for row in choices])
@@ -326,7 +408,7 @@ def _play(
             actions = student(obs, masks)
         agreed += int(labels[np.arange(n), actions].sum())
         next_obs, rewards, dones, infos = env.step(actions)
-        trace.append((obs.astype(np.uint8), masks, labels, rewards.astype(np.float32), dones))  # 0/1 planes
+        trace.append((fit.encode(obs), masks, labels, rewards.astype(np.float32), dones))
         for info in (info for info, done in zip(infos, dones) if done):
             successes.append(float(info.get("is_success", False)))
             lengths.append(float(info["episode"]["l"]))
@@ -345,13 +427,17 @@ def _play(
 class _Fit:
     """The kept states and the supervised fit of a MaskablePPO policy's actor and critic."""
 
-    def __init__(self, policy: Any, learning_rate: float, batch_size: int, gamma: float, seed: int | None) -> None:
+    def __init__(
+        self, policy: Any, learning_rate: float, batch_size: int, gamma: float, seed: int | None, quantum: float = 1.0
+    ) -> None:
         self.policy = policy
+        # Observations are kept as small integers: 0/1 planes (quantum 1), or multiples of quantum in [-1, 1].
+        self.quantum = quantum
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=learning_rate)
         self.batch_size = batch_size
         self.gamma = gamma
         self.rng = np.random.default_rng(seed)
-        self.obs = np.zeros((0, *policy.observation_space.shape), dtype=np.uint8)  # 0/1 planes
+        self.obs = np.zeros((0, *policy.observation_space.shape), dtype=np.uint8 if quantum == 1 else np.int8)
         self.masks = np.zeros((0, policy.action_space.n), dtype=bool)
         self.labels = np.zeros((0, policy.action_space.n), dtype=bool)
         self.returns = np.zeros(0, dtype=np.float32)  # NaN: the episode did not end within the round
@@ -360,6 +446,10 @@ class _Fit:
 
     def __len__(self) -> int:
         return len(self.obs)
+
+    def encode(self, obs: np.ndarray) -> np.ndarray:
+        """Observations as kept: ``obs / quantum`` as small integers."""
+        return np.rint(np.asarray(obs) / self.quantum).astype(self.obs.dtype)
 
     def add(self, trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]) -> int:
         """Keep a round's states not kept before, with the discounted return of each (of the episodes that ended).
@@ -378,7 +468,8 @@ class _Fit:
             returns[t] = running
         obs = obs.reshape(-1, obs.shape[-1])
         new, repeats = [], []
-        for i, key in enumerate(row.tobytes() for row in np.packbits(obs, axis=1)):
+        rows = np.packbits(obs, axis=1) if self.quantum == 1 else obs
+        for i, key in enumerate(row.tobytes() for row in rows):
             kept = self._seen.get(key)
             if kept is None:
                 self._seen[key] = len(self) + len(new)
@@ -416,7 +507,7 @@ class _Fit:
         self.policy.set_training_mode(True)
         for start in range(0, len(order), self.batch_size):
             batch = order[start : start + self.batch_size]
-            x = torch.as_tensor(obs[batch], dtype=torch.float32)
+            x = torch.as_tensor(obs[batch], dtype=torch.float32) * self.quantum
             allowed = torch.as_tensor(masks[batch], dtype=torch.bool)
             best = torch.as_tensor(labels[batch], dtype=torch.bool) & allowed
             log_probs = torch.log_softmax(self._logits(x).masked_fill(~allowed, -1e9), dim=1)

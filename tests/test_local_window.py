@@ -1,0 +1,116 @@
+"""The ``local`` observation: one size on every grid, its crops and distances, and a policy trained on it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from agents.local_window import BLOCK, COARSE, FINE, LOCAL_SIZE, QUANTUM, frontier_distance, local_window
+from conftest import REPO_ROOT
+from sim_server.in_process import InProcessSession
+from trainer.checkpoints import read_settings
+from trainer.memory import RobotMemory
+
+FINE_CELLS, COARSE_CELLS = FINE * FINE, COARSE * COARSE
+
+
+def covrl(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "covrl", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def planes(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One observation's fine ``(5, FINE, FINE)`` and coarse ``(3, COARSE, COARSE)`` planes."""
+    fine = obs[: 5 * FINE_CELLS].reshape(5, FINE, FINE)
+    coarse = obs[5 * FINE_CELLS :].reshape(3, COARSE, COARSE)
+    return fine, coarse
+
+
+@pytest.mark.parametrize("width, height", [(9, 9), (16, 16), (32, 20)])
+def test_the_local_observation_has_the_same_shape_and_space_on_every_grid(width, height):
+    session = InProcessSession(num_envs=3, width=width, height=height, obstacles=[0, width * height // 10],
+                               observation="paper", seed=1)  # fmt: skip
+    memory = RobotMemory(3, width, height)
+    memory.reset(session.reset(seed=1)["obs"])
+    obs = memory.observe("local")
+    assert obs.shape == (3, LOCAL_SIZE) and obs.dtype == np.float32
+    space = memory.observation_space("local")
+    assert space.shape == (LOCAL_SIZE,) and space.contains(obs[0])
+    assert np.array_equal(np.rint(obs / QUANTUM) * QUANTUM, obs)  # multiples of the quantum: stored exactly
+    assert memory.observe("local", [2]).shape == (1, LOCAL_SIZE) and memory.observe("local", []).shape == (0, LOCAL_SIZE)
+
+
+def test_the_crops_and_the_relative_distance_on_a_hand_built_map():
+    # A 5 x 3 grid ([y, x]): columns 0 and 1 covered, a wall at x = 2 with a gap at y = 2, the robot at (0, 0).
+    covered = np.zeros((1, 3, 5), dtype=bool)
+    covered[0, :, :2] = True
+    obstacles = np.zeros((1, 3, 5), dtype=bool)
+    obstacles[0, 0, 2] = obstacles[0, 1, 2] = True
+    fine, coarse = planes(local_window(np.array([[0, 0]]), covered, obstacles)[0])
+    centre = FINE // 2
+
+    def at(plane: int, x: int, y: int) -> float:  # a grid cell's value in the fine crop
+        return float(fine[plane, y + centre, x + centre])
+
+    assert at(0, 0, 0) == 1 and at(0, 3, 0) == 0  # covered
+    assert at(1, 2, 0) == 1 and at(1, 2, 2) == 0  # seen obstacle
+    assert at(2, -1, 0) == 1 and at(2, 0, -1) == 1 and at(2, 4, 2) == 0 and at(2, 5, 0) == 1  # outside
+    # Useful cells: passable, with an uncovered passable cell in their 3x3 window; (1, 1) and (1, 2) see the gap.
+    assert at(3, 1, 1) == 1 and at(3, 1, 2) == 1 and at(3, 1, 0) == 0 and at(3, 0, 0) == 0 and at(3, 2, 0) == 0
+    # The robot is 2 moves from the nearest useful cell (1, 1); distances are relative to that, in 16ths.
+    assert at(4, 0, 0) == 0 and at(4, 1, 0) == -1 * QUANTUM and at(4, 1, 1) == -2 * QUANTUM and at(4, 0, 2) == -1 * QUANTUM
+    assert at(4, 4, 0) == -2 * QUANTUM  # across the gap: (4, 0) is useful too
+    assert at(4, 2, 0) == 1 and at(4, -1, 0) == 1  # an obstacle, off the grid
+    # Coarse blocks of 3 x 3 cells: the robot's own block, and the one to the east of it.
+    mid = COARSE // 2
+    assert (coarse[0, mid, mid], coarse[1, mid, mid], coarse[2, mid, mid]) == (0, 0, 5 * QUANTUM)
+    assert (coarse[0, mid, mid + 1], coarse[1, mid, mid + 1], coarse[2, mid, mid + 1]) == (4 * QUANTUM, 2 * QUANTUM, 3 * QUANTUM)
+    assert coarse[2, 0, 0] == BLOCK * BLOCK * QUANTUM  # far off the grid: every cell outside
+
+
+def test_the_relative_distance_is_the_same_on_a_larger_grid_around_the_same_neighbourhood():
+    # The same 5 x 3 map in the corner of a 40 x 30 grid whose other cells are all covered: the fine
+    # crop's distance plane around it does not depend on how large the grid is.
+    small_cov, small_obs = np.zeros((1, 3, 5), bool), np.zeros((1, 3, 5), bool)
+    small_cov[0, :, :2] = True
+    small_obs[0, :2, 2] = True
+    big_cov, big_obs = np.ones((1, 30, 40), bool), np.zeros((1, 30, 40), bool)
+    big_cov[0, :3, :5], big_obs[0, :3, :5] = small_cov[0], small_obs[0]
+    small = planes(local_window(np.array([[0, 0]]), small_cov, small_obs)[0])[0][4]
+    big = planes(local_window(np.array([[0, 0]]), big_cov, big_obs)[0])[0][4]
+    centre = FINE // 2
+    assert np.array_equal(small[centre : centre + 3, centre : centre + 5], big[centre : centre + 3, centre : centre + 5])
+
+
+def test_frontier_distance_marks_cells_that_reach_no_useful_cell():
+    passable = np.ones((1, 1, 5), bool)
+    passable[0, 0, 2] = False  # a wall cuts the row in two
+    useful = np.zeros((1, 1, 5), bool)
+    useful[0, 0, 4] = True
+    assert frontier_distance(useful, passable)[0, 0].tolist() == [-1, -1, -1, 1, 0]
+
+
+def test_covrl_imitate_on_two_grid_sizes_gives_a_policy_covrl_eval_runs_on_a_16_by_16_set(tmp_path):
+    run = tmp_path / "local"
+    done = covrl("imitate", "--observation", "local", "--sizes", "9,16", "--density", "0-0.12", "--steps", "3200",
+                 "--rounds", "2", "--n-envs", "16", "--epochs", "2", "--seed", "0", "--out", str(run))  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "round 2/2: 3200 steps" in done.stdout
+    settings = read_settings(run / "model.zip")
+    assert settings["env"]["observation"] == "local" and settings["imitation"]["sizes"] == [9, 16]
+    first = settings["imitation"]["history"][0]
+    assert first["success_9"] > 0.9 and first["episodes"] > 0  # the teacher, playing on both sizes, covers its 9 x 9 layouts
+    assert {"agreement_16", "success_16", "length_16"} <= set(first)
+    scenarios = REPO_ROOT / "scenarios" / "grid16-obstacles16-100.jsonl"
+    evaluated = covrl("eval", "--model", str(run / "model.zip"), "--scenarios", str(scenarios), "--num-envs", "50")
+    assert evaluated.returncode == 0, evaluated.stderr
+    row = next(line for line in evaluated.stdout.splitlines() if line.startswith(str(run)))
+    assert row.split()[1] == "100" and int(row.split()[-1]) == 0  # every scenario played; the mask: no collisions
+
+
+def test_covrl_imitate_refuses_sizes_with_the_egocentric_observation(tmp_path):
+    done = covrl("imitate", "--sizes", "9,16", "--out", str(tmp_path / "run"), timeout=60)
+    assert done.returncode == 2
+    assert "--sizes needs --observation local" in done.stderr
