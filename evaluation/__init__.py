@@ -17,14 +17,14 @@ Modules (one job each):
 
 from evaluation.agents import AGENTS, Agent, PlannerAgent, PolicyAgent, RandomAgent, make_agent
 from evaluation.episodes import Episode, read_trajectories, write_trajectories
-from evaluation.metrics import EpisodeMetrics, Summary, episode_metrics, lower_bound, summarize
+from evaluation.metrics import EpisodeMetrics, Summary, episode_metrics, summarize
 from evaluation.replay import Replay, replay, replay_episode
 from evaluation.runner import Evaluation, evaluate, run_episodes
 
 __all__ = [
     "AGENTS", "Agent", "PlannerAgent", "PolicyAgent", "RandomAgent", "make_agent",
     "Episode", "read_trajectories", "write_trajectories",
-    "EpisodeMetrics", "Summary", "episode_metrics", "lower_bound", "summarize",
+    "EpisodeMetrics", "Summary", "episode_metrics", "summarize",
     "Replay", "replay", "replay_episode",
     "Evaluation", "evaluate", "run_episodes",
 ]  # fmt: skip

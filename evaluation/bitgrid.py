@@ -9,7 +9,7 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import Iterator
 
-from sim_server.layouts import MOVES
+from rules.grid import MOVES
 
 
 class BitGrid:

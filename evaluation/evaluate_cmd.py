@@ -23,7 +23,7 @@ from evaluation.episodes import write_trajectories
 from evaluation.metrics import episode_metrics, summarize
 from evaluation.report import format_table, write_csv
 from evaluation.runner import Evaluation, SessionLike, evaluate
-from sim_server.layouts import Scenario, read_scenarios
+from rules.scenarios import Scenario, read_scenarios
 
 
 class _AppendAgent(argparse.Action):

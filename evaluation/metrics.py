@@ -15,28 +15,21 @@ Definitions (the paper names its columns but does not define them; these are our
 - **mean steps**: over all episodes; failures count with their length (a collision ends early,
   a truncation counts the cap).
 - **best episode**: the fewest steps among successful episodes.
-- **lower bound**: once the robot's own window is covered (after any step), a move uncovers at
-  most the 3 cells that enter the window, so an episode needs at least
-  ``1 + ceil(max(0, remaining - first) / 3)`` moves, where ``remaining = coverable - covered at
-  start`` and ``first`` is the most the first step can uncover (the best of the start's own window
-  and its free neighbours' windows, from the layout). When the start's window is covered at reset
-  (``initial_coverage="window"``) ``first <= 3`` and this is at least ``ceil(remaining / 3)``;
-  with the paper's rule (only the start cell covered) the first step can uncover up to 8 cells,
-  which ``ceil(remaining / 3)`` would miss (it says 27 on the open 9 x 9 grid, where search finds
-  25-26; this bound says 25 from an inner start). It is at least 1: an episode ends on a step.
+- **lower bound**: the fewest moves that can cover every coverable cell
+  (:func:`rules.bounds.lower_bound`, which says how it is reckoned).
 - **steps / lower bound**: per successful episode, its steps divided by its bound; the mean.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
 from evaluation.episodes import Episode
-from sim_server.layouts import MOVES, Scenario, coverable_mask
+from rules.bounds import lower_bound
+from rules.scenarios import Scenario, coverable_mask
 
 
 def revisits(positions: Sequence[Sequence[int]]) -> tuple[int, int]:
@@ -64,40 +57,6 @@ def redundancy_rate(positions: Sequence[Sequence[int]]) -> float:
 def paper_redundancy(steps: int, free_cells: int) -> float:
     """The paper's reading of redundancy: ``(steps - free cells) / free cells``, in % (may be negative)."""
     return 100.0 * (steps - free_cells) / free_cells
-
-
-def lower_bound(scenario: Scenario, initial_coverage: str = "start") -> int:
-    """Fewest moves that can cover every coverable cell of ``scenario`` (see the module docstring).
-
-    :param scenario: the layout.
-    :param initial_coverage: ``"start"`` (the paper: only the start cell covered at reset) or ``"window"``.
-    :return: the bound; 1 when nothing is left to cover at the start (an episode ends on a step).
-    """
-    obstacles = scenario.obstacle_grid()
-    coverable = coverable_mask(obstacles, scenario.start)
-    x, y = scenario.start
-    covered = np.zeros_like(coverable)
-    if initial_coverage == "window":
-        covered[_window(x, y)] = True
-        covered &= ~obstacles
-    else:
-        covered[y, x] = True
-    remaining = int((coverable & ~covered).sum())
-    if remaining == 0:
-        return 1
-    # The first step lands on the start (a move off the grid) or on a free neighbour.
-    landings = [(x, y)] + [
-        (x + dx, y + dy)
-        for dx, dy in MOVES
-        if 0 <= x + dx < scenario.width and 0 <= y + dy < scenario.height and not obstacles[y + dy, x + dx]
-    ]
-    first = max(int((coverable & ~covered)[_window(*cell)].sum()) for cell in landings)
-    return 1 + math.ceil(max(0, remaining - first) / 3)
-
-
-def _window(x: int, y: int) -> tuple[slice, slice]:
-    """Index of the 3x3 window of cell ``(x, y)`` in a ``[y, x]`` grid (clipped at the edges)."""
-    return slice(max(0, y - 1), y + 2), slice(max(0, x - 1), x + 2)
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from covrl.files import write_atomic
+from rules.files import write_atomic
 
 DEFAULT_TAGS = ("rollout/ep_rew_mean", "rollout/ep_len_mean", "coverage/success_rate")
 

@@ -16,9 +16,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from evaluation.episodes import Episode, read_trajectories
-from covrl.files import write_atomic
+from rules.files import write_atomic
 from evaluation.replay import Replay, replay_episode
-from sim_server.layouts import Scenario, read_scenarios
+from rules.scenarios import Scenario, read_scenarios
 
 if TYPE_CHECKING:
     from PIL import Image

@@ -13,8 +13,9 @@ from typing import Sequence
 import numpy as np
 
 from evaluation.episodes import Episode
-from sim_server.layouts import MOVES, Scenario, coverable_mask
-from sim_server.rewards import REWARDS
+from rules.grid import MOVES
+from rules.reward import REWARDS
+from rules.scenarios import Scenario, coverable_mask
 
 
 @dataclass

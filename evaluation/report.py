@@ -8,7 +8,7 @@ import os
 from typing import Sequence
 
 from evaluation.episodes import Episode
-from covrl.files import write_atomic
+from rules.files import write_atomic
 from evaluation.metrics import EpisodeMetrics, Summary
 
 # (header, formatter) of each table column; the first five are the paper's (Tables 4, 6, 7).

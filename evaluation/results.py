@@ -17,13 +17,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from covrl.files import write_atomic
+from rules.files import write_atomic
 from evaluation.agents import make_agent
 from evaluation.evaluate_cmd import load_model_agent, run_agents
 from evaluation.metrics import Summary, episode_metrics, summarize
 from evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
 from evaluation.report import format_markdown
-from sim_server.layouts import read_scenarios
+from rules.scenarios import read_scenarios
 from trainer.checkpoints import read_settings
 
 

@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from evaluation.bitgrid import BitGrid
-from sim_server.physics import RAY_DIRECTIONS
+from rules.rays import RAY_DIRECTIONS
 
 
 class RobotMap:
@@ -47,7 +47,7 @@ class RobotMap:
         """The map of a robot at ``position`` that remembers ``covered`` cells and seen ``obstacles``.
 
         This is all an ``egocentric`` observation holds (see
-        :func:`sim_server.observations.egocentric_memory`); the planners need nothing more, since
+        :func:`rules.observation.egocentric_memory`); the planners need nothing more, since
         they treat every cell not known to hold an obstacle as free.
 
         :param grid: the grid geometry.

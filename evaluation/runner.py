@@ -19,7 +19,7 @@ import numpy as np
 
 from evaluation.agents import Agent
 from evaluation.episodes import Episode
-from sim_server.layouts import Scenario
+from rules.scenarios import Scenario
 
 
 class SessionLike(Protocol):

@@ -52,7 +52,7 @@ from evaluation.agents import PolicyAgent
 from evaluation.metrics import episode_metrics, summarize
 from evaluation.runner import evaluate
 from sim_server.in_process import InProcessClient, InProcessSession
-from sim_server.layouts import read_scenarios
+from rules.scenarios import read_scenarios
 from trainer.checkpoints import save_checkpoint
 from trainer.hyperparams import default_hyperparams, model_kwargs
 from trainer.remote_env import env_settings

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.errors import ProtocolError
-from sim_server.layouts import random_layout
+from rules.scenarios import random_layout
 from sim_server.settings import WorldSettings
 
 # Work units (about 4 microseconds each here).

@@ -392,7 +392,8 @@ def run_scenarios(args: argparse.Namespace) -> int:
 
     :return: 0, or 2 when no such layout can be drawn (e.g. too many obstacles)
     """
-    from sim_server.layouts import MAX_SIZE, MIN_SIZE, random_layout, write_scenarios
+    from rules.grid import MAX_SIZE, MIN_SIZE
+    from rules.scenarios import random_layout, write_scenarios
 
     if not MIN_SIZE <= args.size <= MAX_SIZE:
         print(f"covrl scenarios: --size must be in {MIN_SIZE}..{MAX_SIZE}, got {args.size}", file=sys.stderr)

@@ -47,8 +47,8 @@ from protocol.keys import (
 )
 from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible
 from sim_server.budget import DEFAULT_MAX_MEMORY_BYTES, DEFAULT_MAX_REQUEST_WORK, Budget
+from rules.reward import REWARDS
 from sim_server.observations import OBSERVATIONS
-from sim_server.rewards import REWARDS
 from sim_server.scheduler import FairScheduler, Task
 from sim_server.session import DEFAULT_MAX_SESSIONS_PER_CLIENT, Session, SessionTable
 from sim_server.settings import MAX_SEED

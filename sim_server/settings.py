@@ -5,7 +5,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 
 from protocol.errors import ProtocolError
-from sim_server.layouts import MAX_SIZE, MIN_SIZE, Scenario
+from rules.grid import MAX_SIZE, MIN_SIZE
+from rules.reward import REWARDS
+from rules.scenarios import Scenario
+from sim_server.observations import OBSERVATIONS
 
 INITIAL_COVERAGE = ("start", "window")
 MAX_EPISODE_STEPS = 1_000_000
@@ -55,9 +58,6 @@ class WorldSettings:
         :param max_envs: the simulator's limit on ``num_envs``.
         :raises ProtocolError: code ``invalid_settings``, with a message naming the setting.
         """
-        from sim_server.observations import OBSERVATIONS
-        from sim_server.rewards import REWARDS
-
         if data is None:
             data = {}
         if not isinstance(data, dict):

@@ -9,7 +9,7 @@ replies of PROTOCOL.md sections 4.3 and 4.4.
 **Observation space**: set by the observation preset (:mod:`sim_server.observations`); the
 default, ``paper``, is ``Box(0, 1, (11,), float32)``: position, eight ray readings, covered count.
 
-**Rewards**: set by the reward preset (:mod:`sim_server.rewards`); the default, ``paper``, is
+**Rewards**: set by the reward preset (:mod:`rules.reward`); the default, ``paper``, is
 ``-0.1`` per step, ``+0.1`` per newly covered cell, ``-10`` for a collision or ``+0.01`` for a
 safe move, and ``+10`` on completing the coverage.
 
@@ -40,15 +40,17 @@ import numpy as np
 
 from protocol.errors import ProtocolError
 from protocol.spaces import discrete
-from sim_server.layouts import MOVES, Scenario, coverable_mask, random_layout
+from rules.grid import MOVES
+from rules.rays import RAY_DIRECTIONS, RAY_OF_MOVE
+from rules.reward import REWARDS
+from rules.scenarios import Scenario, coverable_mask, random_layout
 from sim_server.observations import OBSERVATIONS
-from sim_server.physics import RAY_DIRECTIONS, CellPhysics
-from sim_server.rewards import REWARDS
+from sim_server.physics import CellPhysics
 from sim_server.settings import WorldSettings
 
 _MOVES = np.array(MOVES, dtype=np.int32)  # (4, 2) dx, dy per action
 # The ray that looks the way each action moves (E, W, N, S) — the robot knows that move is blocked.
-_RAY_OF_ACTION = np.array([RAY_DIRECTIONS.index(move) for move in MOVES])
+_RAY_OF_ACTION = np.array(RAY_OF_MOVE)
 # Offsets of a 3x3 window (dy, dx), applied to grids padded by one cell.
 _WINDOW_DY, _WINDOW_DX = (a.ravel() for a in np.mgrid[-1:2, -1:2])
 _RAY_OFFSETS = np.array(RAY_DIRECTIONS)  # (8, 2) dx, dy per ray

@@ -31,7 +31,7 @@ from evaluation.episodes import Episode, read_trajectories
 from evaluation.evaluate_cmd import load_model_agent, run_agents
 from protocol.client import SimClient
 from protocol.errors import ProtocolError
-from sim_server.layouts import random_layout, read_scenarios
+from rules.scenarios import random_layout, read_scenarios
 from trainer.checkpoints import read_settings
 from trainer.imitation import run_imitation
 from trainer.train import run_training

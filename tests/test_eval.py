@@ -19,7 +19,7 @@ from sim_server.in_process import InProcessSession
 from evaluation.metrics import episode_metrics
 from evaluation.replay import replay_episode
 from evaluation.runner import evaluate, run_episodes
-from sim_server.layouts import random_layout, read_scenarios, write_scenarios
+from rules.scenarios import random_layout, read_scenarios, write_scenarios
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 AGENT_ROWS = ("random", "rollout")

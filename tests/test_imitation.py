@@ -14,7 +14,7 @@ from evaluation.bitgrid import bit_grid
 from evaluation.planner import RolloutPlanner
 from evaluation.robot_map import RobotMap
 from sim_server.in_process import InProcessSession
-from sim_server.observations import egocentric_memory
+from rules.observation import egocentric_memory
 from trainer.checkpoints import load_policy, read_settings
 from trainer.imitation import RolloutTeacher
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from sim_server.layouts import (
+from rules.scenarios import (
     Scenario,
     coverable_mask,
     has_free_neighbour,

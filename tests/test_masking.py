@@ -8,7 +8,7 @@ from sb3_contrib import MaskablePPO
 from evaluation.agents import PolicyAgent
 from evaluation.runner import run_episodes
 from protocol.client import SimClient
-from sim_server.layouts import random_layout
+from rules.scenarios import random_layout
 from trainer import RemoteCoverageEnv, RemoteVecEnv
 from trainer.hyperparams import algorithm_class, default_hyperparams
 

@@ -17,7 +17,7 @@ from evaluation.bitgrid import bit_grid
 from evaluation.planner import FrontierPlanner
 from evaluation.robot_map import RobotMap
 from sim_server.in_process import InProcessClient, InProcessSession
-from sim_server.observations import egocentric_memory
+from rules.observation import egocentric_memory
 from trainer import RemoteCoverageEnv, RemoteVecEnv
 from trainer.memory import RobotMemory, RobotMemoryEnv, simulator_settings
 from trainer.vec_env import RobotMemoryVecEnv

@@ -5,15 +5,9 @@ from __future__ import annotations
 import pytest
 
 from evaluation.episodes import Episode
-from evaluation.metrics import (
-    episode_metrics,
-    lower_bound,
-    paper_redundancy,
-    redundancy_rate,
-    revisits,
-    summarize,
-)
-from sim_server.layouts import Scenario
+from evaluation.metrics import episode_metrics, paper_redundancy, redundancy_rate, revisits, summarize
+from rules.bounds import lower_bound
+from rules.scenarios import Scenario
 
 OPEN = Scenario(9, 9, (4, 4), ())
 

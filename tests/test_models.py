@@ -9,7 +9,7 @@ from evaluation.agents import make_agent
 from evaluation.evaluate_cmd import load_model_agent
 from evaluation.runner import evaluate
 from sim_server.in_process import InProcessSession
-from sim_server.layouts import read_scenarios
+from rules.scenarios import read_scenarios
 
 MODELS = sorted((REPO_ROOT / "models").glob("*.zip"))
 

@@ -10,7 +10,7 @@ from evaluation.bitgrid import bit_grid
 from evaluation.planner import cell_preferences, nearest_target
 from evaluation.robot_map import RobotMap
 from sim_server.in_process import InProcessSession
-from sim_server.observations import egocentric_memory
+from rules.observation import egocentric_memory
 from trainer.hyperparams import HyperparamError, model_kwargs, resolve_hyperparams
 from trainer.networks import FrontierDistance
 from trainer.spaces import to_gym_space

@@ -12,7 +12,7 @@ from evaluation.episodes import write_trajectories
 from sim_server.in_process import InProcessSession
 from evaluation.render import COLOURS, GAP, frame_size, snapshot_steps
 from evaluation.runner import evaluate
-from sim_server.layouts import Scenario, write_scenarios
+from rules.scenarios import Scenario, write_scenarios
 
 CELL = 20
 

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from evaluation.episodes import Episode, read_trajectories, write_trajectories
 from evaluation.replay import replay
-from sim_server.layouts import Scenario, random_layout
+from rules.scenarios import Scenario, random_layout
 from sim_server.settings import WorldSettings
 from sim_server.world import CoverageWorld
 

@@ -6,7 +6,7 @@ import shutil
 import subprocess
 import sys
 
-from sim_server.layouts import read_scenarios, write_scenarios
+from rules.scenarios import read_scenarios, write_scenarios
 from evaluation.paper import TABLE_SETS, TRAINING_TITLES
 
 from conftest import REPO_ROOT

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from protocol.errors import ProtocolError
-from sim_server.physics import RAY_NAMES
+from rules.rays import RAY_NAMES
 from sim_server.settings import WorldSettings
 from sim_server.world import CoverageWorld
 
@@ -232,8 +232,9 @@ def test_egocentric_observation_is_centred_on_the_robot():
 
 def test_pymunk_rays_and_sweeps_agree_with_the_layout_everywhere():
     """Every ray reading and every blocked move, on every cell of many random layouts."""
-    from sim_server.layouts import random_layout
-    from sim_server.physics import RAY_DIRECTIONS, CellPhysics
+    from rules.rays import RAY_DIRECTIONS
+    from rules.scenarios import random_layout
+    from sim_server.physics import CellPhysics
 
     rng = np.random.default_rng(5)
     for _ in range(20):

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 from conftest import REPO_ROOT, RawClient, SimProcess, free_port, unique_id
-from sim_server.layouts import Scenario, coverable_mask, read_scenarios
+from rules.scenarios import Scenario, coverable_mask, read_scenarios
 
 
 def run_module(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from covrl.files import write_atomic
+from rules.files import write_atomic
 from trainer.hyperparams import algorithm_class
 
 SETTINGS_ENTRY = "covrl_settings.json"

@@ -14,7 +14,7 @@ import numpy as np
 
 from evaluation.render import draw_frame
 from evaluation.replay import Replay, replay
-from sim_server.layouts import Scenario
+from rules.scenarios import Scenario
 
 RENDER_MODES = ("rgb_array", "ansi")
 # Text cells, north row first: robot, start, obstacle, covered free cell, uncovered free cell.

@@ -6,7 +6,7 @@ simulators through :class:`~trainer.vec_env.RemoteVecEnv` like any training run 
 give the paper's observation; the robot's memory, :mod:`trainer.memory`, adds the rest). The teacher
 is the project's ``rollout`` planner (:class:`evaluation.planner.RolloutPlanner`), and it sees
 exactly what the student sees: its map is read back out of the student's observation
-(:func:`sim_server.observations.egocentric_memory`), so the student can, in principle, imitate
+(:func:`rules.observation.egocentric_memory`), so the student can, in principle, imitate
 it perfectly and the result stays map-less.
 
 DAgger (Ross et al., 2011), one round after another:
@@ -39,14 +39,14 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from covrl.files import write_atomic
 from agents.local_window import QUANTUM
 from evaluation.bitgrid import bit_grid
 from evaluation.planner import RolloutPlanner
 from evaluation.robot_map import RobotMap
 from protocol.errors import ProtocolError
 from protocol.version import PROTOCOL_VERSION
-from sim_server.observations import egocentric_memory
+from rules.files import write_atomic
+from rules.observation import egocentric_memory
 from trainer.checkpoints import read_settings, save_checkpoint
 from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
 from trainer.remote_env import Obstacles, env_settings

@@ -44,9 +44,9 @@ import numpy as np
 
 from agents.local_window import LOCAL_SIZE, local_window
 from protocol.errors import ProtocolError
-from sim_server.layouts import MOVES
+from rules.grid import MOVES
+from rules.rays import RAY_DIRECTIONS
 from sim_server.observations import OBSERVATIONS
-from sim_server.physics import RAY_DIRECTIONS
 from trainer.spaces import to_gym_space
 
 #: Observation presets this module computes from the paper's observation (``local``: :mod:`agents.local_window`).

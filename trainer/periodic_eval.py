@@ -16,7 +16,7 @@ import torch
 from evaluation.agents import PolicyAgent
 from evaluation.metrics import Summary, episode_metrics, summarize
 from evaluation.runner import evaluate
-from sim_server.layouts import Scenario, read_scenarios
+from rules.scenarios import Scenario, read_scenarios
 
 # Environments stepped together while evaluating (at most one per scenario).
 EVAL_ENVS = 64

@@ -41,7 +41,7 @@ from trainer.callbacks import (
     paper_milestones,
     step_checkpoint_name,
 )
-from covrl.files import write_atomic
+from rules.files import write_atomic
 from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint
 from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
 from trainer.local_sim import LocalSimulator, SimulatorStartError

@@ -1,8 +1,7 @@
 """Layouts of the coverage world: scenarios, the paper's random generator, coverability, files.
 
-A layout (a :class:`Scenario`) is a grid size, a start cell and a set of obstacle cells.
-Coordinates are ``(x, y)`` with x growing east, y growing north and ``(0, 0)`` the south-west
-cell; grids are NumPy arrays indexed ``[y, x]``.
+A layout (a :class:`Scenario`) is a grid size, a start cell and a set of obstacle cells, in the
+coordinates of :mod:`rules.grid`.
 """
 
 from __future__ import annotations
@@ -15,13 +14,8 @@ from typing import Iterable
 
 import numpy as np
 
-from covrl.files import read_json_lines, write_atomic
-
-MIN_SIZE = 2
-MAX_SIZE = 64
-
-# The four moves (east, west, north, south) as (dx, dy): the action order of the protocol.
-MOVES = ((1, 0), (-1, 0), (0, 1), (0, -1))
+from rules.files import read_json_lines, write_atomic
+from rules.grid import MAX_SIZE, MIN_SIZE, MOVES
 
 
 @dataclass(frozen=True)

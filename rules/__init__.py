@@ -1,0 +1,14 @@
+"""The coverage world's shared rules, used by the simulator, the agents and the evaluation.
+
+Plain Python and NumPy only (no physics engine, no transport, no learning library), so that
+every side of the system reads the same definitions:
+
+- :mod:`rules.grid`: grid sizes, the four moves and their action order;
+- :mod:`rules.rays`: the eight ray directions and the ray that looks along each move;
+- :mod:`rules.observation`: the layout of the ``paper`` observation and the ``egocentric`` window;
+- :mod:`rules.scenarios`: layouts (:class:`~rules.scenarios.Scenario`), the paper's random
+  generator, reachable and coverable cells, scenario files;
+- :mod:`rules.reward`: the paper's reward;
+- :mod:`rules.bounds`: the lower bound on the steps of an episode;
+- :mod:`rules.files`: atomic file output.
+"""
