@@ -57,17 +57,18 @@ def _targets(results: dict[str, Any]) -> list[str]:
 
 def _sim(rows: list[dict[str, Any]]) -> list[str]:
     body = [
-        [str(r["obstacles"]), str(r["num_envs"]), _int(r["steps_per_s"]), _int(r["steps_per_s"] / r["num_envs"]),
+        [f"{r.get('size', 9)}x{r.get('size', 9)}", str(r["obstacles"]), str(r["num_envs"]), _int(r["steps_per_s"]), _int(r["steps_per_s"] / r["num_envs"]),
          _us(r["p50_us"]), _us(r["p99_us"])]
         for r in rows
     ]  # fmt: skip
     return [
         "## Simulator core (no transport)",
         "",
-        "`CoverageWorld.step` with random actions, 9x9 grid, paper observation; autoresets included. "
+        "`CoverageWorld.step` with random actions, paper observation; autoresets included (a 32x32 "
+        "episode lasts longer, so it resets less often per step). "
         f"Medians over {rows[0]['repeats']} loops.",
         "",
-        *_table(["obstacles", "envs", "env-steps/s", "step calls/s", "step p50 (µs)", "step p99 (µs)"], body),
+        *_table(["grid", "obstacles", "envs", "env-steps/s", "step calls/s", "step p50 (µs)", "step p99 (µs)"], body),
         "",
     ]
 

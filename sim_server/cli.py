@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 
 from protocol.keys import validate_id
+from rules.floors import LAYOUTS as FLOOR_LAYOUTS
+from rules.floors import aisles_layout, rooms_layout
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 DEFAULT_ROUTER_LISTEN = "tcp/0.0.0.0:7447"
@@ -371,41 +373,68 @@ def run_router(args: argparse.Namespace) -> int:
 
 
 def add_scenarios_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``scenarios``: write a JSON Lines file of completable random layouts."""
+    """Add ``scenarios``: write a JSON Lines file of completable layouts (random, rooms or aisles)."""
     parser = subparsers.add_parser(
         "scenarios",
-        help="generate a JSON Lines file of completable random layouts",
-        description="Draw completable random layouts with the paper's rule and write them as "
-        "JSON Lines (one Scenario per line), the format of create's 'scenarios' setting.",
+        help="generate a JSON Lines file of completable layouts: the paper's random ones, rooms or aisles",
+        description="Draw completable layouts and write them as JSON Lines (one Scenario per line), the "
+        "format of create's 'scenarios' setting: the paper's uniformly random obstacles (--layout random), "
+        "rooms joined by doorways (rooms) or rows of shelves with aisles between them (aisles).",
     )
-    parser.add_argument("--obstacles", type=_non_negative_int, required=True, metavar="K", help="obstacles per layout")
+    parser.add_argument("--layout", choices=("random", *FLOOR_LAYOUTS), default="random", help="kind of layout (default %(default)s)")
+    parser.add_argument(
+        "--obstacles", type=_non_negative_int, metavar="K",
+        help="obstacles per layout: required with --layout random; with rooms or aisles, furniture cells added to the walls (default 0)",
+    )  # fmt: skip
     parser.add_argument("--count", type=_positive_int, required=True, metavar="N", help="number of layouts")
     parser.add_argument("--seed", type=_non_negative_int, required=True, metavar="S", help="random seed (same seed, same layouts)")
     parser.add_argument("--size", type=_positive_int, default=9, metavar="CELLS", help="grid width and height (default %(default)s)")
+    parser.add_argument("--room", type=int, metavar="CELLS", help="rooms: regions wider than this are cut by a wall (default 6)")
+    parser.add_argument("--door", type=int, metavar="CELLS", help="rooms: doorway width (default 1)")
+    parser.add_argument("--pitch", type=int, metavar="CELLS", help="aisles: cells from one shelf row to the next (default 3)")
+    parser.add_argument("--cross-aisles", type=int, metavar="N", help="aisles: gaps through every shelf row (default 1)")
     parser.add_argument("--out", metavar="FILE", help="output file, written atomically (default: stdout)")
     parser.set_defaults(func=run_scenarios)
     return parser
 
 
+# The options of each floor layout: (option, keyword of its generator).
+_FLOOR_OPTIONS = {"rooms": (("room", "room"), ("door", "door")), "aisles": (("pitch", "pitch"), ("cross_aisles", "cross_aisles"))}
+
+
 def run_scenarios(args: argparse.Namespace) -> int:
     """``scenarios``: draw ``--count`` completable layouts from ``np.random.default_rng(--seed)``.
 
-    :return: 0, or 2 when no such layout can be drawn (e.g. too many obstacles)
+    :return: 0, or 2 when no such layout can be drawn (e.g. too many obstacles) or an option does
+        not apply to the layout
     """
     from rules.grid import MAX_SIZE, MIN_SIZE
     from rules.scenarios import random_layout, write_scenarios
 
+    def refuse(message: str) -> int:
+        print(f"covrl scenarios: {message}", file=sys.stderr)
+        return 2
+
     if not MIN_SIZE <= args.size <= MAX_SIZE:
-        print(f"covrl scenarios: --size must be in {MIN_SIZE}..{MAX_SIZE}, got {args.size}", file=sys.stderr)
-        return 2
+        return refuse(f"--size must be in {MIN_SIZE}..{MAX_SIZE}, got {args.size}")
+    given = {option: getattr(args, option) for options in _FLOOR_OPTIONS.values() for option, _ in options}
+    own = dict(_FLOOR_OPTIONS.get(args.layout, ()))
+    stray = [option for option, value in given.items() if value is not None and option not in own]
+    if stray:
+        return refuse(f"--{stray[0].replace('_', '-')} does not apply to --layout {args.layout}")
+    if args.layout == "random" and args.obstacles is None:
+        return refuse("--layout random needs --obstacles K (obstacles per layout)")
     rng = np.random.default_rng(args.seed)
+    if args.layout == "random":
+        draw = lambda: random_layout(rng, args.size, args.size, args.obstacles, completable=True)  # noqa: E731
+    else:
+        generator = rooms_layout if args.layout == "rooms" else aisles_layout
+        options = {keyword: given[option] for option, keyword in own.items() if given[option] is not None}
+        draw = lambda: generator(rng, args.size, args.size, furniture=args.obstacles or 0, **options)  # noqa: E731
     try:
-        scenarios = [
-            random_layout(rng, args.size, args.size, args.obstacles, completable=True) for _ in range(args.count)
-        ]
+        scenarios = [draw() for _ in range(args.count)]
     except ValueError as exc:
-        print(f"covrl scenarios: {exc}", file=sys.stderr)
-        return 2
+        return refuse(str(exc))
     if args.out:
         write_scenarios(args.out, scenarios)
     else:

@@ -46,7 +46,8 @@ def test_sim_suite_json() -> None:
     results = run_bench("sim")
     assert_common(results, "sim")
     rows = results["suites"]["sim"]
-    assert {(r["obstacles"], r["num_envs"]) for r in rows} == {(o, n) for o in (0, 5) for n in (1, 16, 64, 256)}
+    nine = {(9, o, n) for o in (0, 5) for n in (1, 16, 64, 256)}
+    assert {(r["size"], r["obstacles"], r["num_envs"]) for r in rows} == nine | {(16, 32, 1), (32, 123, 1)}  # quick: 1 env on large grids
     for row in rows:
         assert_latency_figures({k: v for k, v in row.items() if k in LATENCY_KEYS})
     assert all(t["met"] is None for t in results["targets"])  # no channel or train suite ran

@@ -1,0 +1,158 @@
+"""Layouts that look like floors: rooms joined by doorways, and aisles between rows of shelves.
+
+The paper draws its obstacles uniformly over the grid (:func:`rules.scenarios.random_layout`);
+real coverage (cleaning, inspection, warehouses, fields) meets walls and rows. Both generators here
+return an ordinary :class:`~rules.scenarios.Scenario` (so files of them are read by every simulator
+that reads scenario files) whose every free cell is coverable from the start, and take all their
+randomness from the ``rng`` they are given: the same seed draws the same layouts.
+
+- :func:`rooms_layout`: the grid is cut by one-cell walls, each with a doorway, into rooms no wider
+  than ``room`` cells (recursive division: a wall across the longer side of a region, at a random
+  place, then the same in both halves).
+- :func:`aisles_layout`: rows of shelves one cell thick, ``pitch`` cells apart, across the grid
+  (east-west or north-south at random), with a free aisle around them and ``cross_aisles`` gaps
+  through every row.
+
+Both may add ``furniture``: that many more obstacle cells drawn uniformly among the free ones.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rules.grid import MAX_SIZE, MIN_SIZE
+from rules.scenarios import Scenario, has_free_neighbour, is_completable
+
+LAYOUTS = ("rooms", "aisles")
+
+
+def rooms_layout(
+    rng: np.random.Generator,
+    width: int,
+    height: int,
+    room: int = 6,
+    door: int = 1,
+    furniture: int = 0,
+    max_tries: int = 10_000,
+) -> Scenario:
+    """Draw a floor of rooms joined by doorways.
+
+    :param rng: the random generator (the only source of randomness).
+    :param width: grid width in cells.
+    :param height: grid height in cells.
+    :param room: a region wider or taller than this many cells is cut by a wall (at least 3).
+    :param door: doorway width in cells (at least 1).
+    :param furniture: extra obstacle cells drawn uniformly among the free cells.
+    :raises ValueError: naming the parameter that makes no valid layout possible.
+    """
+    if room < 3:
+        raise ValueError(f"room must be at least 3 cells, got {room}")
+    if door < 1:
+        raise ValueError(f"door must be at least 1 cell, got {door}")
+    _check_size(width, height)
+
+    def draw() -> np.ndarray:
+        grid = np.zeros((height, width), dtype=bool)
+        _divide(rng, grid, 0, 0, width, height, room, door)
+        return grid
+
+    return _finish(rng, draw, furniture, max_tries, f"{width}x{height} rooms of {room} cells")
+
+
+def aisles_layout(
+    rng: np.random.Generator,
+    width: int,
+    height: int,
+    pitch: int = 3,
+    cross_aisles: int = 1,
+    furniture: int = 0,
+    max_tries: int = 10_000,
+) -> Scenario:
+    """Draw a floor of shelf rows with aisles between them.
+
+    :param rng: the random generator (the only source of randomness).
+    :param width: grid width in cells.
+    :param height: grid height in cells.
+    :param pitch: cells from one shelf row to the next (at least 2: a row and one aisle).
+    :param cross_aisles: gaps through every row, at the same places in every row (at least 0).
+    :param furniture: extra obstacle cells drawn uniformly among the free cells.
+    :raises ValueError: naming the parameter that makes no valid layout possible.
+    """
+    if pitch < 2:
+        raise ValueError(f"pitch must be at least 2 cells, got {pitch}")
+    if cross_aisles < 0:
+        raise ValueError(f"cross_aisles must be at least 0, got {cross_aisles}")
+    _check_size(width, height)
+
+    def draw() -> np.ndarray:
+        across = bool(rng.integers(2))  # rows run east-west (True) or north-south
+        rows, length = (height, width) if across else (width, height)
+        shelves = np.zeros((rows, length), dtype=bool)
+        gaps = rng.choice(np.arange(2, length - 2), size=min(cross_aisles, length - 4), replace=False) if length > 4 else []
+        if length >= 3:  # a shelf row leaves a free cell at both of its ends
+            for row in range(1 + int(rng.integers(pitch)), rows - 1, pitch):
+                shelves[row, 1 : length - 1] = True
+                shelves[row, gaps] = False
+        return shelves if across else shelves.T
+
+    return _finish(rng, draw, furniture, max_tries, f"{width}x{height} aisles {pitch} cells apart")
+
+
+def _check_size(width: int, height: int) -> None:
+    for name, value in (("width", width), ("height", height)):
+        if not MIN_SIZE <= value <= MAX_SIZE:
+            raise ValueError(f"{name} must be in {MIN_SIZE}..{MAX_SIZE}, got {value}")
+
+
+def _divide(rng: np.random.Generator, grid: np.ndarray, x0: int, y0: int, x1: int, y1: int, room: int, door: int) -> None:
+    """Cut the region ``[x0, x1) x [y0, y1)`` of ``grid`` by walls until no side exceeds ``room``.
+
+    A wall never ends in front of a doorway of the walls around the region (it would close it).
+    """
+    w, h = x1 - x0, y1 - y0
+    if max(w, h) <= room or min(w, h) < 3:
+        return
+    vertical = w > h or (w == h and bool(rng.integers(2)))
+    if vertical:  # a wall of column ``at`` from y0 to y1, two free cells at least on each side
+        places = [at for at in range(x0 + 2, x1 - 2) if _closed(grid, y0 - 1, at) and _closed(grid, y1, at)]
+    else:
+        places = [at for at in range(y0 + 2, y1 - 2) if _closed(grid, at, x0 - 1) and _closed(grid, at, x1)]
+    if not places:  # too narrow for a wall with two free cells on each side, or every place blocks a door
+        return
+    at = int(rng.choice(places))
+    length = h if vertical else w
+    opening = int(rng.integers(0, max(length - door, 0) + 1))
+    if vertical:
+        grid[y0:y1, at] = True
+        grid[y0 + opening : y0 + opening + door, at] = False
+        _divide(rng, grid, x0, y0, at, y1, room, door)
+        _divide(rng, grid, at + 1, y0, x1, y1, room, door)
+    else:
+        grid[at, x0:x1] = True
+        grid[at, x0 + opening : x0 + opening + door] = False
+        _divide(rng, grid, x0, y0, x1, at, room, door)
+        _divide(rng, grid, x0, at + 1, x1, y1, room, door)
+
+
+def _closed(grid: np.ndarray, y: int, x: int) -> bool:
+    """True when cell ``(x, y)`` is a wall or off the grid (not a doorway a new wall could close)."""
+    return not (0 <= y < grid.shape[0] and 0 <= x < grid.shape[1]) or bool(grid[y, x])
+
+
+def _finish(rng: np.random.Generator, draw, furniture: int, max_tries: int, what: str) -> Scenario:
+    """Draw floors with ``draw()`` and add furniture and a start until the layout is completable."""
+    if furniture < 0:
+        raise ValueError(f"furniture must be at least 0, got {furniture}")
+    for _ in range(max_tries):
+        grid = draw()
+        free = np.flatnonzero(~grid)
+        if furniture > len(free) - 2:
+            raise ValueError(f"furniture {furniture} leaves no room on a {what} floor ({len(free)} free cells)")
+        grid.flat[rng.choice(free, size=furniture, replace=False)] = True
+        free = np.flatnonzero(~grid)
+        cell = int(rng.choice(free))
+        start = (cell % grid.shape[1], cell // grid.shape[1])
+        if has_free_neighbour(grid, start) and is_completable(grid, start):
+            ys, xs = np.nonzero(grid)
+            return Scenario(grid.shape[1], grid.shape[0], start, tuple((int(x), int(y)) for x, y in zip(xs, ys)))
+    raise ValueError(f"no completable {what} with {furniture} furniture cells in {max_tries} draws; use less furniture")
