@@ -104,8 +104,9 @@ def _agreement_on_teacher_paths(model) -> tuple[float, float]:
 
 def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_train_resume_take(tmp_path):
     run = tmp_path / "imitation"
+    # --set gives the PPO phase of a later --resume short rollouts (16 x 64 steps) and one epoch.
     done = covrl("imitate", "--steps", "6400", "--rounds", "2", "--n-envs", "16", "--epochs", "6",
-                 "--seed", "0", "--out", str(run))  # fmt: skip
+                 "--seed", "0", "--set", "n_steps=64", "n_epochs=1", "--out", str(run))  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "round 2/2: 6400 steps" in done.stdout
     settings = read_settings(run / "model.zip")
@@ -126,19 +127,20 @@ def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_tr
     row = next(line for line in evaluated.stdout.splitlines() if line.startswith(str(run)))
     assert int(row.split()[-1]) == 0  # no collisions: the mask
     # covrl imitate --init goes on from it: the student plays every round, the steps add up.
-    more = covrl("imitate", "--init", str(run / "model.zip"), "--sample", "--steps", "3200", "--rounds", "1",
+    more = covrl("imitate", "--init", str(run / "model.zip"), "--sample", "--steps", "1600", "--rounds", "1",
                  "--n-envs", "16", "--epochs", "1", "--seed", "1", "--out", str(tmp_path / "more"))  # fmt: skip
     assert more.returncode == 0, more.stderr
-    assert "round 1/1: 9600 steps" in more.stdout and "student agreed" in more.stdout
+    assert "round 1/1: 8000 steps" in more.stdout and "student agreed" in more.stdout
     continued = read_settings(tmp_path / "more" / "model.zip")
-    assert continued["imitation"]["before"] == settings["imitation"] and continued["num_timesteps"] == 9600
-    assert continued["total_steps"] == 9600  # a plain covrl train --resume would not stop at once
+    assert continued["imitation"]["before"] == settings["imitation"] and continued["num_timesteps"] == 8000
+    assert continued["total_steps"] == 8000  # a plain covrl train --resume would not stop at once
     assert continued["imitation"]["sample"] is True and continued["imitation"]["init"] == str(run / "model.zip")
-    # covrl train --resume continues it with MaskablePPO, and keeps how it was started.
-    resumed = covrl("train", "--resume", str(run / "model.zip"), "--steps", str(6400 + 4096), "--n-envs", "16")
+    # covrl train --resume continues it with MaskablePPO (one rollout of 16 x 64 steps, the
+    # hyperparameters imitate stored), and keeps how it was started.
+    resumed = covrl("train", "--resume", str(run / "model.zip"), "--steps", str(6400 + 1024), "--n-envs", "16")
     assert resumed.returncode == 0, resumed.stderr
     model, after = load_policy(run / "model.zip")
-    assert model.num_timesteps >= 6400 + 4096
+    assert model.num_timesteps >= 6400 + 1024 and model.n_steps == 64
     assert after["imitation"] == settings["imitation"] and after["algo"] == "maskable_ppo"
 
 
