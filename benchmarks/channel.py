@@ -34,7 +34,7 @@ from benchmarks.socket_floor import SocketEchoClient, SocketEchoProcess
 from benchmarks.timing import LoopStats, calibrate, summarise, time_calls
 from protocol.client import SimClient
 from protocol.codec import encode
-from trainer.local_sim import LocalSimulator
+from protocol.local import LocalSimulator
 
 OBSTACLES = 5
 KINDS = ("echo", "remote", "in_process", "socket", "echo_low_latency", "remote_spin")

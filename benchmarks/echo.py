@@ -5,7 +5,7 @@ simulator's own key expression ``covrl/sim/{NAME}/rpc/*`` and replies to each qu
 payload, unchanged: the same Zenoh path as a real step (one query, one reply, same key shape,
 another process) with no decoding, no simulation and no encoding. It follows the simulator's
 startup contract, printing ``covrl-sim <id> ready on <endpoint>`` once serving, so that
-:class:`~trainer.local_sim.LocalSimulator` can start and stop it; it stops on SIGINT/SIGTERM.
+:class:`~protocol.local.LocalSimulator` can start and stop it; it stops on SIGINT/SIGTERM.
 
 :class:`EchoClient` is the matching client: one declared querier, as
 :class:`~protocol.client.SimClient` uses for its requests.
@@ -20,9 +20,9 @@ import time
 import zenoh
 
 from protocol.keys import rpc_key, rpc_queryable, validate_id
+from protocol.local import LocalSimulator
 from protocol.transport import open_zenoh
 from sim_server.cli import StopSignal
-from trainer.local_sim import LocalSimulator
 
 # How long EchoClient waits for the echo's queryable to be reachable.
 CONNECT_TIMEOUT = 10.0

@@ -24,7 +24,7 @@ import numpy as np
 import trainer  # noqa: F401  (registers covrl/Coverage-v0)
 from benchmarks.timing import median
 from protocol.client import SimClient
-from trainer.local_sim import LocalSimulator
+from protocol.local import LocalSimulator
 from trainer.registration import ENV_ID
 from trainer.remote_env import RemoteCoverageEnv
 from trainer.vec_env import RemoteVecEnv

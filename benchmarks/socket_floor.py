@@ -15,7 +15,7 @@ import struct
 import sys
 
 from protocol.keys import validate_id
-from trainer.local_sim import LocalSimulator
+from protocol.local import LocalSimulator
 
 _LENGTH = struct.Struct("!I")
 

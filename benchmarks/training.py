@@ -32,13 +32,14 @@ from typing import Any
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sim_server.in_process import InProcessClient
+from agents.checkpoints import algorithm_class
 from benchmarks.timing import median
 from protocol.client import SimClient
-from trainer.hyperparams import algorithm_class, default_hyperparams
-from trainer.local_sim import LocalSimulator
+from protocol.local import LocalSimulator
+from sim_server.in_process import InProcessClient
 from trainer.eager_vec_env import EagerRemoteVecEnv
 from trainer.grouped_vec_env import split_groups
+from trainer.hyperparams import default_hyperparams
 from trainer.overlap import overlapped_class
 from trainer.vec_env import RemoteVecEnv
 

@@ -22,9 +22,10 @@ from typing import Any
 
 import torch
 
+from agents.checkpoints import algorithm_class
 from benchmarks.timing import median
 from sim_server.in_process import InProcessClient
-from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
+from trainer.hyperparams import model_kwargs, resolve_hyperparams
 from trainer.vec_env import RemoteVecEnv
 
 VARIANTS: dict[str, dict[str, Any]] = {

@@ -1,12 +1,11 @@
-"""Evaluation of coverage agents: metrics, the batched evaluation loop, baselines and planners, pictures.
+"""Evaluation of coverage agents: metrics, the batched evaluation loop, the paper's tables, pictures.
 
 Modules (one job each):
 
 - :mod:`evaluation.metrics`: success, coverage, redundancy, lower bound; per episode and per agent.
 - :mod:`evaluation.runner`: one episode per scenario, many at a time, in one session.
-- :mod:`evaluation.agents`: trained policies, the random baseline and the classical planners.
-- :mod:`evaluation.planner`, :mod:`evaluation.robot_map`, :mod:`evaluation.bitgrid`: the planners,
-  the robot's own map, and bit-mask cell sets.
+- the agents it evaluates (trained policies, the random baseline, the classical planners) are
+  the :mod:`agents` package's (:mod:`agents.batch`); the lower bound on steps is :mod:`rules.bounds`.
 - :mod:`evaluation.episodes`, :mod:`evaluation.replay`, :mod:`evaluation.report`: trajectory files,
   an independent replay of the rules, the results table and CSV.
 - :mod:`evaluation.render`, :mod:`evaluation.plot`, :mod:`evaluation.watch`: episode pictures,
@@ -15,14 +14,12 @@ Modules (one job each):
 - :mod:`evaluation.cli`: ``covrl eval``, ``covrl render``, ``covrl plot``, ``covrl watch``.
 """
 
-from evaluation.agents import AGENTS, Agent, PlannerAgent, PolicyAgent, RandomAgent, make_agent
 from evaluation.episodes import Episode, read_trajectories, write_trajectories
 from evaluation.metrics import EpisodeMetrics, Summary, episode_metrics, summarize
 from evaluation.replay import Replay, replay, replay_episode
 from evaluation.runner import Evaluation, evaluate, run_episodes
 
 __all__ = [
-    "AGENTS", "Agent", "PlannerAgent", "PolicyAgent", "RandomAgent", "make_agent",
     "Episode", "read_trajectories", "write_trajectories",
     "EpisodeMetrics", "Summary", "episode_metrics", "summarize",
     "Replay", "replay", "replay_episode",

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from evaluation.agents import AGENTS, Agent, PolicyAgent, make_agent
+from agents.batch import AGENTS, Agent, PolicyAgent, make_agent
 from evaluation.episodes import write_trajectories
 from evaluation.metrics import episode_metrics, summarize
 from evaluation.report import format_table, write_csv
@@ -133,14 +133,14 @@ def load_model_agent(
 ) -> PolicyAgent:
     """A trained policy from a ``covrl train`` checkpoint, with the environment settings it carries.
 
-    :param seed: seed of the sampled actions (see :class:`~evaluation.agents.PolicyAgent`).
+    :param seed: seed of the sampled actions (see :class:`~agents.batch.PolicyAgent`).
 
     :raises ValueError: when there is no checkpoint at ``path``.
     """
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"no checkpoint at {path}; train one with: covrl train --out runs/NAME")
-    from trainer.checkpoints import load_policy
+    from agents.checkpoints import load_policy
 
     model, settings = load_policy(path, device="cpu")
     return PolicyAgent(model, settings.get("env", {}), name=name or str(path), deterministic=deterministic, seed=seed)
@@ -206,7 +206,7 @@ def run_agent_rows(
 
     with ExitStack() as stack:
         if not connect:
-            from trainer.local_sim import LocalSimulator
+            from protocol.local import LocalSimulator
 
             local = stack.enter_context(LocalSimulator(extra_args=["--max-envs", str(max(num_envs, 1))]))
             connect, sim_id = [local.endpoint], local.sim_id
@@ -233,7 +233,7 @@ def run_agent_rows(
 def _opener(client: Any, agent: Agent) -> Callable[[dict[str, Any]], SessionLike]:
     """``open_session`` for :func:`~evaluation.runner.evaluate`: check the presets against ``hello``,
     create the session, and let the agent refuse it (closing it then)."""
-    from trainer.memory import check_presets
+    from protocol.presets import check_presets
 
     def open_session(settings: dict[str, Any]) -> SessionLike:
         check_presets(client, settings)

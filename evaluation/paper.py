@@ -14,7 +14,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from trainer.callbacks import steps_label
+
+def steps_label(steps: int) -> str:
+    """
+    :return: ``steps`` written short: ``100000`` -> ``"100k"``, ``40000000`` -> ``"40M"``.
+    """
+    for unit, size in (("M", 1_000_000), ("k", 1_000)):
+        if steps >= size and steps % size == 0:
+            return f"{steps // size}{unit}"
+    return str(steps)
 
 
 @dataclass(frozen=True)

@@ -17,14 +17,14 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from rules.files import write_atomic
-from evaluation.agents import make_agent
+from agents.batch import make_agent
+from agents.checkpoints import read_settings
 from evaluation.evaluate_cmd import load_model_agent, run_agents
 from evaluation.metrics import Summary, episode_metrics, summarize
 from evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
 from evaluation.report import format_markdown
+from rules.files import write_atomic
 from rules.scenarios import read_scenarios
-from trainer.checkpoints import read_settings
 
 
 @dataclass(frozen=True)

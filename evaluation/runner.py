@@ -17,7 +17,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from evaluation.agents import Agent
+from agents.batch import Agent
 from evaluation.episodes import Episode
 from rules.scenarios import Scenario
 

@@ -48,12 +48,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from evaluation.agents import PolicyAgent
+from agents.batch import PolicyAgent
+from agents.checkpoints import save_checkpoint
 from evaluation.metrics import episode_metrics, summarize
 from evaluation.runner import evaluate
-from sim_server.in_process import InProcessClient, InProcessSession
 from rules.scenarios import read_scenarios
-from trainer.checkpoints import save_checkpoint
+from sim_server.in_process import InProcessClient, InProcessSession
 from trainer.hyperparams import default_hyperparams, model_kwargs
 from trainer.remote_env import env_settings
 from trainer.vec_env import RemoteVecEnv

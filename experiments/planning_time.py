@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.agents import Agent, make_agent
+from agents.batch import Agent, make_agent
 from evaluation.evaluate_cmd import load_model_agent, read_scenarios, run_agents
 
 

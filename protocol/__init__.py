@@ -1,4 +1,4 @@
-"""covrl simulator protocol: codec, key expressions, errors, versions, spaces, Zenoh client.
+"""covrl simulator protocol: codec, key expressions, errors, versions, spaces, Zenoh client, a local simulator process.
 
 The wire specification is ``PROTOCOL.md`` beside this file.
 """

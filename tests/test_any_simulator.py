@@ -4,7 +4,7 @@ egocentric``, ``covrl imitate`` and ``covrl eval`` with every agent, with the ep
 covrl's own simulator on the same scenario files.
 
 The trainer builds the egocentric observation and the action masks from the paper's
-observation (:mod:`trainer.memory`); the shipped models, trained on covrl's simulator-side
+observation (:mod:`agents.memory`); the shipped models, trained on covrl's simulator-side
 egocentric preset, play exactly as they did there.
 """
 
@@ -25,14 +25,14 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT, SimProcess, free_port, unique_id
+from agents.batch import PolicyAgent
+from agents.checkpoints import read_settings
 from covrl.cli import main as covrl
-from evaluation.agents import PolicyAgent
 from evaluation.episodes import Episode, read_trajectories
 from evaluation.evaluate_cmd import load_model_agent, run_agents
 from protocol.client import SimClient
 from protocol.errors import ProtocolError
 from rules.scenarios import random_layout, read_scenarios
-from trainer.checkpoints import read_settings
 from trainer.imitation import run_imitation
 from trainer.train import run_training
 from trainer.vec_env import RemoteVecEnv
@@ -134,7 +134,7 @@ class SimulatorSidePolicy(PolicyAgent):
 
 @pytest.mark.parametrize("path", EGOCENTRIC_MODELS, ids=[p.stem for p in EGOCENTRIC_MODELS])
 def test_shipped_egocentric_models_play_agent_side_as_they_played_on_the_simulators_preset(sims, path):
-    from trainer.checkpoints import load_policy
+    from agents.checkpoints import load_policy
 
     model, settings = load_policy(path, device="cpu")
     scenarios = read_scenarios(REPO_ROOT / "scenarios" / "obstacles5-100.jsonl")[:8]

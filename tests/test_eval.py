@@ -12,14 +12,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from agents.batch import make_agent
 from covrl.cli import main
-from evaluation.agents import make_agent
 from evaluation.episodes import read_trajectories
-from sim_server.in_process import InProcessSession
 from evaluation.metrics import episode_metrics
 from evaluation.replay import replay_episode
 from evaluation.runner import evaluate, run_episodes
 from rules.scenarios import random_layout, read_scenarios, write_scenarios
+from sim_server.in_process import InProcessSession
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 AGENT_ROWS = ("random", "rollout")
@@ -41,7 +41,7 @@ class _PaperSpaces(gym.Env):
 def make_checkpoint(path: Path) -> Path:
     from stable_baselines3 import PPO
 
-    from trainer.checkpoints import save_checkpoint
+    from agents.checkpoints import save_checkpoint
     from trainer.remote_env import env_settings
 
     model = PPO("MlpPolicy", _PaperSpaces(), n_steps=8, batch_size=8, seed=0, device="cpu")

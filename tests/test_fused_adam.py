@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+from agents.checkpoints import algorithm_class
 from sim_server.in_process import InProcessClient
-from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
+from trainer.hyperparams import model_kwargs, resolve_hyperparams
 from trainer.vec_env import RemoteVecEnv
 
 SMALL = ["n_steps=64", "batch_size=32", "n_epochs=2"]

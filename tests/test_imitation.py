@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT
-from evaluation.bitgrid import bit_grid
-from evaluation.planner import RolloutPlanner
-from evaluation.robot_map import RobotMap
-from sim_server.in_process import InProcessSession
+from agents.bitgrid import bit_grid
+from agents.checkpoints import load_policy, read_settings
+from agents.planners import RolloutPlanner
+from agents.robot_map import RobotMap
 from rules.observation import egocentric_memory
-from trainer.checkpoints import load_policy, read_settings
+from sim_server.in_process import InProcessSession
 from trainer.imitation import RolloutTeacher
 
 def covrl(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:

@@ -10,9 +10,9 @@ import pytest
 
 from agents.local_window import BLOCK, COARSE, FINE, LOCAL_SIZE, QUANTUM, frontier_distance, local_window
 from conftest import REPO_ROOT
+from agents.checkpoints import read_settings
+from agents.memory import RobotMemory
 from sim_server.in_process import InProcessSession
-from trainer.checkpoints import read_settings
-from trainer.memory import RobotMemory
 
 FINE_CELLS, COARSE_CELLS = FINE * FINE, COARSE * COARSE
 

@@ -5,12 +5,13 @@ from __future__ import annotations
 import numpy as np
 from sb3_contrib import MaskablePPO
 
-from evaluation.agents import PolicyAgent
+from agents.batch import PolicyAgent
+from agents.checkpoints import algorithm_class
 from evaluation.runner import run_episodes
 from protocol.client import SimClient
 from rules.scenarios import random_layout
 from trainer import RemoteCoverageEnv, RemoteVecEnv
-from trainer.hyperparams import algorithm_class, default_hyperparams
+from trainer.hyperparams import default_hyperparams
 
 # The robot starts at (4, 4) with obstacles east and south of it.
 BOXED = {"width": 9, "height": 9, "start": [4, 4], "obstacles": [[5, 4], [4, 3]]}

@@ -1,7 +1,7 @@
 """The robot's memory on the agent's side is the simulator's, step by step.
 
 covrl's simulator still offers the ``egocentric`` preset and the ``action_mask`` infos; the
-trainer computes both itself from the ``paper`` observation (:mod:`trainer.memory`). These tests
+trainer computes both itself from the ``paper`` observation (:mod:`agents.memory`). These tests
 step covrl's simulator twice on the same layouts, once on each side, and require identical
 planes and masks at every step, on many random layouts (0..10 obstacles), across autoresets,
 for both coverage rules, on grids that are not square; in this process (many layouts, fast),
@@ -13,13 +13,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluation.bitgrid import bit_grid
-from evaluation.planner import FrontierPlanner
-from evaluation.robot_map import RobotMap
-from sim_server.in_process import InProcessClient, InProcessSession
+from agents.bitgrid import bit_grid
+from agents.memory import RobotMemory
+from agents.planners import FrontierPlanner
+from agents.robot_map import RobotMap
 from rules.observation import egocentric_memory
+from sim_server.in_process import InProcessClient, InProcessSession
 from trainer import RemoteCoverageEnv, RemoteVecEnv
-from trainer.memory import RobotMemory, RobotMemoryEnv, simulator_settings
+from trainer.memory import RobotMemoryEnv, simulator_settings
 from trainer.vec_env import RobotMemoryVecEnv
 
 

@@ -14,16 +14,12 @@ from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
+from agents.checkpoints import load_policy, read_settings, save_checkpoint
+from evaluation.paper import steps_label
 from protocol.client import SimClient
 from trainer import RemoteCoverageEnv, RemoteVecEnv
-from trainer.callbacks import MilestoneCheckpointCallback, CoverageStatsCallback, paper_milestones, steps_label
-from trainer.checkpoints import load_policy, read_settings, save_checkpoint
-from trainer.hyperparams import (
-    HyperparamError,
-    default_hyperparams,
-    parse_value,
-    resolve_hyperparams,
-)
+from trainer.callbacks import CoverageStatsCallback, MilestoneCheckpointCallback, paper_milestones
+from trainer.hyperparams import HyperparamError, default_hyperparams, parse_value, resolve_hyperparams
 from trainer.vec_env import split_envs
 
 

@@ -18,6 +18,8 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm import tqdm
 
+from evaluation.paper import steps_label
+
 
 def paper_milestones(obstacles: int | list[int]) -> list[int]:
     """
@@ -26,16 +28,6 @@ def paper_milestones(obstacles: int | list[int]) -> list[int]:
         obstacles (Exp 1), 10M, 20M, 40M with obstacles (Exp 2).
     """
     return [100_000, 300_000, 500_000] if max(np.atleast_1d(obstacles)) == 0 else [10_000_000, 20_000_000, 40_000_000]
-
-
-def steps_label(steps: int) -> str:
-    """
-    :return: ``steps`` written short: ``100000`` -> ``"100k"``, ``40000000`` -> ``"40M"``.
-    """
-    for unit, size in (("M", 1_000_000), ("k", 1_000)):
-        if steps >= size and steps % size == 0:
-            return f"{steps // size}{unit}"
-    return str(steps)
 
 
 class MilestoneCheckpointCallback(BaseCallback):

@@ -234,7 +234,7 @@ def _exit_code(command: str, run: Callable[[], object]) -> int:
     """
     from protocol.errors import ProtocolError
     from trainer.hyperparams import HyperparamError
-    from trainer.local_sim import SimulatorStartError
+    from protocol.local import SimulatorStartError
     from trainer.train import TrainingStopped, UsageError
 
     try:

@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 from protocol.client import SimClient
 from protocol.errors import ProtocolError
-from trainer.local_sim import LocalSimulator
+from protocol.local import LocalSimulator
 
 
 # The finalisers of the resources not released yet, run at interpreter exit.

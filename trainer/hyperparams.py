@@ -15,6 +15,8 @@ from typing import Any
 
 import yaml
 
+from agents.checkpoints import algorithm_class
+
 # MLP with two hidden layers of 64 for both the actor and the critic (separate networks).
 PAPER_POLICY_KWARGS: dict[str, Any] = {"net_arch": {"pi": [64, 64], "vf": [64, 64]}}
 
@@ -56,21 +58,6 @@ _RESERVED = {"self", "policy", "env", "tensorboard_log", "verbose", "seed", "dev
 
 class HyperparamError(ValueError):
     """A hyperparameter override names an unknown key or has a value of the wrong type."""
-
-
-def algorithm_class(algo: str) -> type:
-    """
-    :param algo: ``"ppo"``, ``"a2c"`` or ``"maskable_ppo"``.
-    :return: the Stable-Baselines3 (or sb3-contrib) class of that algorithm.
-    :raises HyperparamError: for any other name.
-    """
-    from sb3_contrib import MaskablePPO
-    from stable_baselines3 import A2C, PPO
-
-    classes = {"ppo": PPO, "a2c": A2C, "maskable_ppo": MaskablePPO}
-    if algo not in classes:
-        raise HyperparamError(f"unknown algorithm {algo!r}: choose one of {', '.join(classes)}")
-    return classes[algo]
 
 
 def default_hyperparams(algo: str) -> dict[str, Any]:

@@ -3,8 +3,8 @@
 The student is the very policy ``covrl train --algo maskable_ppo`` trains (SB3's
 ``MaskablePPO`` with its ``MlpPolicy``), on the ``egocentric`` observation, stepping remote
 simulators through :class:`~trainer.vec_env.RemoteVecEnv` like any training run (the simulators
-give the paper's observation; the robot's memory, :mod:`trainer.memory`, adds the rest). The teacher
-is the project's ``rollout`` planner (:class:`evaluation.planner.RolloutPlanner`), and it sees
+give the paper's observation; the robot's memory, :mod:`agents.memory`, adds the rest). The teacher
+is the project's ``rollout`` planner (:class:`agents.planners.RolloutPlanner`), and it sees
 exactly what the student sees: its map is read back out of the student's observation
 (:func:`rules.observation.egocentric_memory`), so the student can, in principle, imitate
 it perfectly and the result stays map-less.
@@ -39,16 +39,16 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from agents.bitgrid import bit_grid
+from agents.checkpoints import algorithm_class, read_settings, save_checkpoint
 from agents.local_window import QUANTUM
-from evaluation.bitgrid import bit_grid
-from evaluation.planner import RolloutPlanner
-from evaluation.robot_map import RobotMap
+from agents.planners import RolloutPlanner
+from agents.robot_map import RobotMap
 from protocol.errors import ProtocolError
 from protocol.version import PROTOCOL_VERSION
 from rules.files import write_atomic
 from rules.observation import egocentric_memory
-from trainer.checkpoints import read_settings, save_checkpoint
-from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
+from trainer.hyperparams import model_kwargs, resolve_hyperparams
 from trainer.remote_env import Obstacles, env_settings
 from trainer.train import (
     Endpoints,
@@ -182,7 +182,7 @@ def run_imitation(
     :param overrides: ``key=value`` hyperparameter overrides, applied after ``config``.
     :param connect: Zenoh endpoint(s) of a running simulator (``None``: start a local one). Any
         simulator with the ``paper`` observation will do: the egocentric observation and the
-        action masks are computed on this side (:mod:`trainer.memory`).
+        action masks are computed on this side (:mod:`agents.memory`).
     :param sim_id: the simulator(s) to use.
     :param zenoh_config: Zenoh JSON5 configuration file.
     :param seed: seed of the layouts and the network (``None``: random).

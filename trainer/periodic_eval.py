@@ -13,7 +13,7 @@ from typing import Any, Callable
 
 import torch
 
-from evaluation.agents import PolicyAgent
+from agents.batch import PolicyAgent
 from evaluation.metrics import Summary, episode_metrics, summarize
 from evaluation.runner import evaluate
 from rules.scenarios import Scenario, read_scenarios

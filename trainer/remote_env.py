@@ -14,10 +14,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from agents.spaces import to_gym_space
 from protocol.client import SimClient
 from trainer.env_resources import EnvResources
 from trainer.episode_view import RENDER_MODES, EpisodeView
-from trainer.spaces import to_gym_space
 
 
 Obstacles = int | tuple[int, int] | list[int]  # a count, or [low, high] drawn per layout (protocol 1.1)

@@ -4,7 +4,7 @@ Read top to bottom, :func:`run_training`:
 
 1. settles the run's settings (fresh: the paper's defaults plus overrides; resumed: the
    settings stored in the checkpoint) and its directory ``runs/<algo>-<k>obs-<timestamp>/``;
-2. starts a :class:`~trainer.local_sim.LocalSimulator` unless ``connect`` (or a Zenoh
+2. starts a :class:`~protocol.local.LocalSimulator` unless ``connect`` (or a Zenoh
    configuration file) says where simulators are;
 3. opens a :class:`~trainer.vec_env.RemoteVecEnv` and builds (or loads) the SB3 model;
 4. learns, with checkpoints at the paper's milestones, every ``save_every`` steps and at the
@@ -30,10 +30,14 @@ import numpy as np
 import torch
 from stable_baselines3.common.vec_env import VecEnv
 
+from agents.checkpoints import algorithm_class, read_settings, run_dir_of, save_checkpoint
+from agents.memory import AGENT_SIDE_OBSERVATIONS
 from protocol.client import SimClient, discover_simulators
 from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost
+from protocol.local import LocalSimulator, SimulatorStartError
 from protocol.transport import open_zenoh
 from protocol.version import PROTOCOL_VERSION
+from rules.files import write_atomic
 from trainer.callbacks import (
     CoverageStatsCallback,
     MilestoneCheckpointCallback,
@@ -41,13 +45,10 @@ from trainer.callbacks import (
     paper_milestones,
     step_checkpoint_name,
 )
-from rules.files import write_atomic
-from trainer.checkpoints import read_settings, run_dir_of, save_checkpoint
-from trainer.hyperparams import algorithm_class, model_kwargs, resolve_hyperparams
-from trainer.local_sim import LocalSimulator, SimulatorStartError
 from trainer.eager_vec_env import EagerRemoteVecEnv
 from trainer.grouped_vec_env import split_groups
-from trainer.memory import AGENT_SIDE_OBSERVATIONS, simulator_settings
+from trainer.hyperparams import model_kwargs, resolve_hyperparams
+from trainer.memory import simulator_settings
 from trainer.overlap import overlap_groups, overlapped_class
 from trainer.periodic_eval import evaluation_callbacks
 from trainer.remote_env import env_settings
@@ -264,7 +265,7 @@ def open_simulators(
     over them. Used at the start of a run and again after a reconnect.
 
     The simulators are asked for the ``paper`` observation whenever the run's observation is
-    computed agent-side (``egocentric``, :mod:`trainer.memory`), so that any simulator that
+    computed agent-side (``egocentric``, :mod:`agents.memory`), so that any simulator that
     implements the paper's sensors serves the run; the environment is then wrapped in a
     :class:`~trainer.vec_env.RobotMemoryVecEnv`, which also gives the action masks (for the
     ``paper`` observation too). Other presets are the simulator's own and pass through.
@@ -275,7 +276,7 @@ def open_simulators(
     :return: everything opened (the caller closes it).
     :raises UsageError: ``n_envs`` is fewer than the simulators.
     :raises protocol.errors.SimulatorUnreachable: when a simulator is not found.
-    :raises trainer.local_sim.SimulatorStartError: the local simulator did not start.
+    :raises protocol.local.SimulatorStartError: the local simulator did not start.
     """
     with contextlib.ExitStack() as stack:
         endpoint, targets, local = connect, sim_ids, None
@@ -373,7 +374,7 @@ def run_training(
     :param overrides: ``key=value`` hyperparameter overrides, applied after ``config``.
     :param save_every: steps between periodic checkpoints (default: a twentieth of ``steps``).
     :param observation: observation preset (default ``"paper"``); ``"egocentric"`` is computed
-        on the trainer's side from the simulator's ``paper`` observation (:mod:`trainer.memory`).
+        on the trainer's side from the simulator's ``paper`` observation (:mod:`agents.memory`).
     :param width: grid width in cells (default 9, the paper's).
     :param height: grid height in cells (default 9).
     :param milestones: step counts of the named checkpoints (default: the paper's, see

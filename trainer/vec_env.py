@@ -7,7 +7,7 @@ The reply's ``final`` block becomes SB3's ``terminal_observation``, ``TimeLimit.
 ``episode`` and ``is_success`` infos, so no ``Monitor`` wrapper is needed.
 
 :class:`RobotMemoryVecEnv` wraps a VecEnv on the ``paper`` observation in its robots' memories
-(:class:`trainer.memory.RobotMemory`): the ``egocentric`` observation and the action masks are
+(:class:`agents.memory.RobotMemory`): the ``egocentric`` observation and the action masks are
 computed on the trainer's side, so a simulator needs only the paper's sensors.
 """
 
@@ -21,11 +21,14 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn, VecEnvWrapper
 
+from agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
+from agents.spaces import to_gym_space
 from protocol.client import RemoteSession, SimClient
 from protocol.errors import ProtocolError
-from trainer.memory import AGENT_SIDE_OBSERVATIONS, PAPER_RAYS, RobotMemory, check_paper_space, check_presets, setting
+from protocol.presets import check_presets
+from rules.observation import PAPER_RAYS
+from trainer.memory import check_paper_space, setting
 from trainer.remote_env import Obstacles, env_settings, info_at
-from trainer.spaces import to_gym_space
 
 
 def split_envs(n_envs: int, n_parts: int) -> list[int]:

@@ -5,7 +5,7 @@ step reply — and answers with one action per environment, so every row of an e
 measured through the same protocol. Every agent asks the simulator only for the ``paper``
 observation (or a preset of the simulator's own that a policy was trained on): a policy on the
 ``egocentric`` observation has it built from the paper's by its robots' memories
-(:class:`trainer.memory.RobotMemory`), and so have the action masks, so any simulator that
+(:class:`agents.memory.RobotMemory`), and so have the action masks, so any simulator that
 implements PROTOCOL.md runs every agent. The evaluation loop (:mod:`evaluation.runner`) calls
 
 0. :meth:`Agent.check_session` once the session is created (``covrl eval`` does), to refuse a
@@ -24,12 +24,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from evaluation.bitgrid import bit_grid
-from evaluation.planner import PLANNERS
-from evaluation.robot_map import RobotMap
-
-# Columns of the ``paper`` observation that hold the eight ray readings (E, NE, ..., SE).
-PAPER_RAYS = slice(2, 10)
+from agents.bitgrid import bit_grid
+from agents.planners import PLANNERS
+from agents.robot_map import RobotMap
+from rules.observation import PAPER_RAYS, PAPER_SIZE
 
 
 class Agent:
@@ -94,7 +92,7 @@ class PlannerAgent(Agent):
     """A classical online planner per environment, each with its own map (no prior map).
 
     Each robot builds its map from its positions (``info["position"]``) and its ray readings
-    (the ``paper`` observation), then a planner of :data:`evaluation.planner.PLANNERS` picks
+    (the ``paper`` observation), then a planner of :data:`agents.planners.PLANNERS` picks
     its move.
 
     :param planner: ``"frontier"`` or ``"rollout"``.
@@ -149,14 +147,14 @@ class PolicyAgent(Agent):
     """A trained SB3 policy, queried on the whole batch at once (``model.predict``).
 
     The session gives the ``paper`` observation whenever the policy's own is computed
-    agent-side (``egocentric``): the agent keeps a :class:`~trainer.memory.RobotMemory` of each
+    agent-side (``egocentric``): the agent keeps a :class:`~agents.memory.RobotMemory` of each
     robot and feeds the policy what it builds, and a masked policy (sb3-contrib's
     ``MaskablePPO``) the memory's action masks (the same as the simulator's ``action_mask``,
     which a simulator need not send).
 
     :param model: an SB3 model (anything with ``predict(obs, deterministic=...)``).
     :param env_settings: the environment settings it was trained with (``settings["env"]`` of
-        :func:`trainer.checkpoints.load_policy`); its observation and reward presets and its
+        :func:`agents.checkpoints.load_policy`); its observation and reward presets and its
         initial coverage rule are used.
     :param name: the row label.
     :param deterministic: take the most likely action instead of sampling.
@@ -167,7 +165,7 @@ class PolicyAgent(Agent):
     def __init__(
         self, model: Any, env_settings: dict[str, Any], name: str, deterministic: bool = False, seed: int | None = 0
     ) -> None:
-        from trainer.memory import AGENT_SIDE_OBSERVATIONS
+        from agents.memory import AGENT_SIDE_OBSERVATIONS
 
         super().__init__(name)
         self.model = model
@@ -184,7 +182,7 @@ class PolicyAgent(Agent):
         self._masked = "action_masks" in _parameters(model.predict)  # sb3-contrib's MaskablePPO
         self._state: Any = None
         self._starts = np.zeros(0, dtype=bool)
-        self.memory: Any = None  # a trainer.memory.RobotMemory of the session's robots, when agent-side
+        self.memory: Any = None  # a agents.memory.RobotMemory of the session's robots, when agent-side
         self._fresh = self._retired = np.zeros(0, dtype=bool)
         self._last = np.zeros(0, dtype=np.int64)
 
@@ -193,17 +191,17 @@ class PolicyAgent(Agent):
 
         :raises ValueError: naming both shapes and the grid the policy was trained on.
         """
-        from trainer.memory import RobotMemory
-        from trainer.spaces import to_gym_space
+        from agents.memory import RobotMemory
+        from agents.spaces import to_gym_space
 
         settings = session.settings
         width, height = int(settings.get("width", 9)), int(settings.get("height", 9))
         given = to_gym_space(session.observation_space)
         if self._agent_side:
-            if getattr(given, "shape", None) != (11,):
+            if getattr(given, "shape", None) != (PAPER_SIZE,):
                 raise ValueError(
                     f"the simulator's 'paper' observation has shape {getattr(given, 'shape', given)}, "
-                    "not (11,) as PROTOCOL.md section 7 defines it"
+                    f"not ({PAPER_SIZE},) as PROTOCOL.md section 7 defines it"
                 )
             given = RobotMemory(1, width, height).observation_space(self.policy_observation)
         wanted = self.model.observation_space
@@ -228,7 +226,7 @@ class PolicyAgent(Agent):
         self._starts = np.ones(num_envs, dtype=bool)
         self.memory = None
         if self._agent_side:
-            from trainer.memory import RobotMemory
+            from agents.memory import RobotMemory
 
             width, height = int(settings.get("width", 9)), int(settings.get("height", 9))
             self.memory = RobotMemory(num_envs, width, height, str(settings.get("initial_coverage", "start")))

@@ -1,7 +1,8 @@
 """Start a covrl simulator as a child process on a free loopback port.
 
-``covrl train`` without ``--connect`` uses this, so the simulator and the trainer stay two
-processes talking over Zenoh even on one machine.
+``covrl train``, ``covrl eval`` and the benchmarks use this without ``--connect``, so the
+simulator and its client stay two processes talking over Zenoh even on one machine: nothing on
+the client's side imports the simulator's code.
 """
 
 from __future__ import annotations

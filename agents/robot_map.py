@@ -12,7 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
-from evaluation.bitgrid import BitGrid
+from agents.bitgrid import BitGrid
 from rules.rays import RAY_DIRECTIONS
 
 

@@ -24,9 +24,23 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from rules.files import write_atomic
-from trainer.hyperparams import algorithm_class
 
 SETTINGS_ENTRY = "covrl_settings.json"
+
+
+def algorithm_class(algo: str) -> type:
+    """
+    :param algo: ``"ppo"``, ``"a2c"`` or ``"maskable_ppo"``.
+    :return: the Stable-Baselines3 (or sb3-contrib) class of that algorithm.
+    :raises ValueError: for any other name.
+    """
+    from sb3_contrib import MaskablePPO
+    from stable_baselines3 import A2C, PPO
+
+    classes = {"ppo": PPO, "a2c": A2C, "maskable_ppo": MaskablePPO}
+    if algo not in classes:
+        raise ValueError(f"unknown algorithm {algo!r}: choose one of {', '.join(classes)}")
+    return classes[algo]
 
 
 def save_checkpoint(model: BaseAlgorithm, path: str | Path, settings: dict[str, Any]) -> Path:

@@ -1,0 +1,16 @@
+"""The agents: what chooses the robot's moves, the learned policies and the classical planners alike.
+
+Every agent sees only what the protocol gives (the paper's observation and the ``info`` position)
+and keeps the rest itself. Modules (one job each):
+
+- :mod:`agents.batch`: the agents ``covrl eval`` drives over a batch of environments (random,
+  the ``frontier`` and ``rollout`` planners, trained policies) and their registry;
+- :mod:`agents.planners`, :mod:`agents.robot_map`, :mod:`agents.bitgrid`: the classical planners,
+  the robot's own map, and bit-mask cell sets;
+- :mod:`agents.memory`: the robot's memory built from the paper's observation, and the
+  observations computed from it (:mod:`agents.local_window`: the ``local`` one);
+- :mod:`agents.checkpoints`: saving and loading trained policies with their settings;
+- :mod:`agents.spaces`: the protocol's Space maps as gymnasium spaces.
+
+Agents reach a simulator only through :mod:`protocol`; the shared rules are :mod:`rules`.
+"""
