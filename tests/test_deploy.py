@@ -3,9 +3,9 @@
 - ``docker compose config -q`` (or Debian's ``docker-compose``) validates the compose file
   when one of them is installed; skipped otherwise.
 - The compose services' own commands, health checks and environment run as plain processes on
-  loopback: ``covrl router`` stands in for the Zenoh router image, then the ``sim`` service's
-  command, its health check, and the ``trainer`` service's command for a very short run; and
-  two ``sim`` replicas (``--scale sim=2``) that the trainer both uses.
+  loopback, once for the module (``--scale sim=2``): ``covrl router`` stands in for the Zenoh
+  router image, then two replicas of the ``sim`` service (each with its own host name) and
+  their health checks, and the ``trainer`` service's command for a very short run that uses both.
 - The pins agree: the router image has the eclipse-zenoh binding's version, and the Dockerfile
   installs the torch that pyproject.toml pins, as a non-root user.
 """
@@ -31,7 +31,7 @@ COMPOSE_FILE = REPO_ROOT / "docker-compose.yml"
 SECURE_OVERRIDE = REPO_ROOT / "deploy" / "docker-compose.secure.yml"
 DOCKERFILE = REPO_ROOT / "Dockerfile"
 # A training run short enough for the test suite.
-SHORT_RUN = {"COVRL_STEPS": "2000", "COVRL_N_ENVS": "2", "COVRL_TRAIN_ARGS": "--set n_steps=64 --seed 0", "COVRL_RUN": "compose-run"}
+SHORT_RUN = {"COVRL_STEPS": "512", "COVRL_N_ENVS": "2", "COVRL_TRAIN_ARGS": "--set n_steps=64 --seed 0", "COVRL_RUN": "compose-run"}
 TRAIN_TIMEOUT = 120.0
 
 
@@ -101,11 +101,12 @@ class ComposeAsProcesses:
         """Start ``service``'s command as a process."""
         return CovrlProcess(self.command(service), env=self.environment(service), name=f"compose service {service}")
 
-    def health(self, service: str) -> subprocess.CompletedProcess:
-        """Run ``service``'s health check (a ``CMD-SHELL`` test) once."""
+    def health(self, service: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+        """Run ``service``'s health check (a ``CMD-SHELL`` test) once, in ``env`` (default: the
+        service's :meth:`environment`)."""
         test = self.services[service]["healthcheck"]["test"]
         assert test[0] == "CMD-SHELL", test
-        return subprocess.run(["sh", "-c", self.localise(test[1])], env=self.environment(service),
+        return subprocess.run(["sh", "-c", self.localise(test[1])], env=env or self.environment(service),
                               capture_output=True, text=True, timeout=60)
 
 
@@ -144,70 +145,86 @@ def test_dockerfile_pins_cpu_torch_and_drops_root():
 # ---------------------------------------------------------------------- the services, run here
 
 
-def test_compose_services_train_together_as_plain_processes(covrl_process, tmp_path: Path):
-    """router (``covrl router`` standing in) + the sim service + a short trainer run."""
-    _, router_endpoint = start_router(covrl_process)
-    runs = tmp_path / "runs"
+REPLICAS = ("sim-replica0", "sim-replica1")
+# One line of a simulator's log per session that ended: how many environments and steps it had.
+SESSION_ENDED = re.compile(r"session \w+ ended \([^)]*\): client=\S+ num_envs=(?P<envs>\d+) steps=(?P<steps>\d+)")
+
+
+@dataclass
+class ComposeRun:
+    """What one run of the compose services as plain processes showed (see :func:`compose_run`)."""
+
+    health_before: subprocess.CompletedProcess  # replica 0's sim health check, no simulator running yet
+    health: dict[str, subprocess.CompletedProcess]  # each replica's health check once it is ready
+    trainer_code: int
+    trainer_output: str
+    run: Path  # the trainer's run directory
+    trainer_health: subprocess.CompletedProcess
+    sim_codes: dict[str, int]  # each replica's exit code after SIGTERM
+    sim_logs: dict[str, str]
+
+
+def replica_env(compose: ComposeAsProcesses, bin_dir: Path, hostname: str) -> dict[str, str]:
+    """The sim service's environment for the replica whose container host name is ``hostname``
+    (a ``hostname`` script first on PATH stands in for the container's)."""
+    bin_dir.mkdir()
+    (bin_dir / "hostname").write_text(f"#!/bin/sh\necho {hostname}\n")
+    (bin_dir / "hostname").chmod(0o755)
+    env = compose.environment("sim")
+    env["PATH"] = f"{bin_dir}{os.pathsep}{env['PATH']}"
+    return env
+
+
+@pytest.fixture(scope="module")
+def compose_run(module_processes, tmp_path_factory: pytest.TempPathFactory) -> ComposeRun:
+    """``docker compose up --scale sim=2`` as plain processes, once for the tests of this module:
+    ``covrl router`` standing in for the router image, two replicas of the sim service (each
+    with its own host name), their health checks, and the trainer service's short run."""
+    _, router_endpoint = start_router(module_processes)
+    tmp = tmp_path_factory.mktemp("compose")
+    runs = tmp / "runs"
     runs.mkdir()
-    compose = ComposeAsProcesses(
-        SHORT_RUN,
-        {"/opt/covrl": str(REPO_ROOT), "/runs": str(runs), "/tmp/covrl-run": str(tmp_path / "covrl-run")},
-        router_endpoint.split("/", 1)[1],
-    )
-    sim_id = f"sim-{socket.gethostname()}"
-
-    assert compose.health("sim").returncode != 0, "the sim health check passes with no simulator running"
-    sim = compose.start("sim")
-    try:
-        sim.wait_line(f"covrl-sim {sim_id} ready on ")
-        health = compose.health("sim")
-        assert health.returncode == 0, health.stdout + health.stderr + sim.output()
-
-        trainer = compose.start("trainer")
-        try:
-            assert trainer.wait(TRAIN_TIMEOUT) == 0, trainer.output()
-        finally:
-            trainer.stop()
-        run = runs / SHORT_RUN["COVRL_RUN"]
-        assert (run / "model.zip").is_file() and (run / "settings.json").is_file(), trainer.output()
-        assert compose.health("trainer").returncode == 0
-    finally:
-        assert sim.stop() == 0, sim.output()
-
-
-def test_scaled_simulators_all_get_environments(covrl_process, tmp_path: Path):
-    """``--scale sim=2``: two replicas of the sim service (distinct host names), one trainer."""
-    _, router_endpoint = start_router(covrl_process)
-    runs = tmp_path / "runs"
-    runs.mkdir()
-    paths = {"/opt/covrl": str(REPO_ROOT), "/runs": str(runs), "/tmp/covrl-run": str(tmp_path / "covrl-run")}
+    paths = {"/opt/covrl": str(REPO_ROOT), "/runs": str(runs), "/tmp/covrl-run": str(tmp / "covrl-run")}
     compose = ComposeAsProcesses(SHORT_RUN, paths, router_endpoint.split("/", 1)[1])
-    replicas = []
-    for n in range(2):
-        # Each replica has its own container host name; a `hostname` first on PATH stands in for it.
-        bin_dir = tmp_path / f"replica-{n}"
-        bin_dir.mkdir()
-        (bin_dir / "hostname").write_text(f"#!/bin/sh\necho replica{n}\n")
-        (bin_dir / "hostname").chmod(0o755)
-        env = compose.environment("sim")
-        env["PATH"] = f"{bin_dir}:{env['PATH']}"
-        replica = CovrlProcess(compose.command("sim"), env=env, name=f"sim replica {n}")
-        replicas.append(replica)
-        replica.wait_line(f"covrl-sim sim-replica{n} ready on ")
+    envs = {sim_id: replica_env(compose, tmp / sim_id, sim_id.removeprefix("sim-")) for sim_id in REPLICAS}
+    health_before = compose.health("sim", envs[REPLICAS[0]])
+    replicas = {sim_id: CovrlProcess(compose.command("sim"), env=env, name=sim_id) for sim_id, env in envs.items()}
     try:
-        clients = [SimClient(router_endpoint, sim_id=f"sim-replica{n}") for n in range(2)]
+        for sim_id, replica in replicas.items():
+            replica.wait_line(f"covrl-sim {sim_id} ready on ")
+        health = {sim_id: compose.health("sim", env) for sim_id, env in envs.items()}
         trainer = compose.start("trainer")
-        used: set[str] = set()
         try:
-            while trainer.process.poll() is None and len(used) < 2:
-                used |= {c.sim_id for c in clients if c.status()["load"]["sessions"] > 0}
-                time.sleep(0.05)
-            assert len(used) == 2 or trainer.wait(TRAIN_TIMEOUT) == 0, trainer.output()
+            trainer_code = trainer.wait(TRAIN_TIMEOUT)
         finally:
             trainer.stop()
-            for client in clients:
-                client.close()
-        assert used == {"sim-replica0", "sim-replica1"}, f"the trainer used only {sorted(used)}"
+        trainer_health = compose.health("trainer")
     finally:
-        for replica in replicas:
-            replica.stop()
+        sim_codes = {sim_id: replica.stop() for sim_id, replica in replicas.items()}
+    return ComposeRun(
+        health_before=health_before, health=health, trainer_code=trainer_code, trainer_output=trainer.output(),
+        run=runs / SHORT_RUN["COVRL_RUN"], trainer_health=trainer_health, sim_codes=sim_codes,
+        sim_logs={sim_id: replica.log() for sim_id, replica in replicas.items()},
+    )  # fmt: skip
+
+
+def test_compose_services_train_together_as_plain_processes(compose_run: ComposeRun):
+    """router + the sim service (health check failing, then passing) + a short trainer run."""
+    assert compose_run.health_before.returncode != 0, "the sim health check passes with no simulator running"
+    for sim_id, health in compose_run.health.items():
+        assert health.returncode == 0, f"{sim_id}: {health.stdout}{health.stderr}{compose_run.sim_logs[sim_id][-3000:]}"
+    assert compose_run.trainer_code == 0, compose_run.trainer_output
+    run = compose_run.run
+    assert (run / "model.zip").is_file() and (run / "settings.json").is_file(), compose_run.trainer_output
+    assert compose_run.trainer_health.returncode == 0
+    assert compose_run.sim_codes == dict.fromkeys(REPLICAS, 0), compose_run.sim_logs
+
+
+def test_scaled_simulators_all_get_environments(compose_run: ComposeRun):
+    """``--scale sim=2``: the trainer (``--all-sims``) stepped environments on both replicas."""
+    assert compose_run.trainer_code == 0, compose_run.trainer_output
+    for sim_id, log in compose_run.sim_logs.items():
+        sessions = [match.groupdict() for match in SESSION_ENDED.finditer(log)]
+        assert any(int(s["envs"]) > 0 and int(s["steps"]) > 0 for s in sessions), f"the trainer did not step {sim_id}:\n{log[-3000:]}"
+    settings = json.loads((compose_run.run / "settings.json").read_text())
+    assert sorted(sim["id"] for sim in settings["simulators"]) == list(REPLICAS)
