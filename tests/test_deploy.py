@@ -13,19 +13,19 @@
 from __future__ import annotations
 
 import importlib.metadata
+import json
+import os
 import re
 import shutil
-import socket
 import subprocess
-import time
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import yaml
 
-from deploy_helpers import REPO_ROOT, CovrlProcess, child_env, covrl_process, start_router  # noqa: F401  (fixture)
-from protocol.client import SimClient
+from deploy_helpers import REPO_ROOT, CovrlProcess, child_env, module_processes, start_router  # noqa: F401  (fixture)
 
 COMPOSE_FILE = REPO_ROOT / "docker-compose.yml"
 SECURE_OVERRIDE = REPO_ROOT / "deploy" / "docker-compose.secure.yml"
