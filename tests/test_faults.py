@@ -7,6 +7,9 @@
   resumes the run, and that command works against a restarted simulator.
 - A trainer killed with SIGKILL has its sessions freed on the simulator (seen in ``status``).
 
+Simulators that only listen are ``python -m sim_server serve`` processes (the ``start_sim_server``
+fixture); ``covrl sim serve`` connects one to a router.
+
 Detection times are printed as ``measured: ...`` lines (``pytest -s`` shows them); the tests
 do not assert on them, only that detection happens.
 """
@@ -22,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import SimProcess, free_port, unique_id
+from conftest import SimProcess, unique_id
 from deploy_helpers import (  # noqa: F401  (fixtures)
     DEPLOY_ZENOH,
     CovrlProcess,
@@ -86,14 +89,12 @@ def test_killed_simulator_is_noticed_through_a_router(covrl_process):
         assert_lost_on_request(client, session)
 
 
-def test_frozen_simulator_is_noticed_when_its_lease_expires(covrl_process, tmp_path: Path):
+def test_frozen_simulator_is_noticed_when_its_lease_expires(start_sim_server, tmp_path: Path):
     """SIGSTOP keeps the TCP connection open: only the Zenoh lease can tell the peer is gone."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = tmp_path / "lease.json5"
     config.write_text(json.dumps({"transport": {"link": {"tx": {"lease": TEST_LEASE_MS}}}}))
-    sim_id = unique_id("sim")
-    sim = start_sim(covrl_process, sim_id, "--listen", endpoint, "--zenoh-config", str(config))
-    with SimClient(endpoint, sim_id=sim_id) as client:
+    sim = start_sim_server("--zenoh-config", str(config))
+    with SimClient(sim.endpoint, sim_id=sim.sim_id) as client:
         session = client.create()
         session.reset()
         took = kill_and_time_until_lost(sim, client, signal.SIGSTOP)
@@ -101,7 +102,7 @@ def test_frozen_simulator_is_noticed_when_its_lease_expires(covrl_process, tmp_p
         assert_lost_on_request(client, session)
         # Thaw it before the client closes: closing Zenoh while a reconnection to a frozen
         # peer hangs in its handshake takes Zenoh's 10 s close timeout.
-        sim.send(signal.SIGCONT)
+        sim.process.send_signal(signal.SIGCONT)
 
 
 # ---------------------------------------------------------------------- the trainer's side
@@ -116,9 +117,9 @@ def wait_for_training(observer: SimClient, min_steps: int = 64) -> dict:
     return wait_until(training_session, "the trainer to step its session", timeout=60, interval=0.1)
 
 
-def test_trainer_saves_and_prints_the_resume_command_when_its_simulator_dies(covrl_process, tmp_path: Path):
-    sim_id, endpoint = unique_id("sim"), f"tcp/127.0.0.1:{free_port()}"
-    sim = start_sim(covrl_process, sim_id, "--listen", endpoint)
+def test_trainer_saves_and_prints_the_resume_command_when_its_simulator_dies(start_sim_server, covrl_process, tmp_path: Path):
+    sim = start_sim_server()
+    sim_id, endpoint = sim.sim_id, sim.endpoint
     run = tmp_path / "run"
     trainer = covrl_process("train", "--connect", endpoint, "--sim", sim_id, "--steps", "1000000",
                             "--out", str(run), *TRAIN_ARGS, ready=None)
@@ -138,7 +139,7 @@ def test_trainer_saves_and_prints_the_resume_command_when_its_simulator_dies(cov
     assert command[:4] == ["covrl", "train", "--resume", str(checkpoint)], command
 
     # The printed command resumes the run once the simulator is back (shortened to a few steps).
-    start_sim(covrl_process, sim_id, "--listen", endpoint)
+    start_sim_server(sim_id=sim_id, endpoint=endpoint)
     done_at = int(checkpoint.stem.rsplit("_", 1)[-1]) + 128
     command[command.index("--steps") + 1] = str(done_at)
     resumed = covrl_process(*command[1:], ready=None)
@@ -146,9 +147,9 @@ def test_trainer_saves_and_prints_the_resume_command_when_its_simulator_dies(cov
     assert (run / "model.zip").is_file()
 
 
-def test_killed_trainer_has_its_sessions_freed(covrl_process, tmp_path: Path):
-    sim_id, endpoint = unique_id("sim"), f"tcp/127.0.0.1:{free_port()}"
-    start_sim(covrl_process, sim_id, "--listen", endpoint)
+def test_killed_trainer_has_its_sessions_freed(start_sim_server, covrl_process, tmp_path: Path):
+    sim = start_sim_server()
+    sim_id, endpoint = sim.sim_id, sim.endpoint
     trainer = covrl_process("train", "--connect", endpoint, "--sim", sim_id, "--steps", "1000000",
                             "--out", str(tmp_path / "run"), *TRAIN_ARGS, ready=None)
     with SimClient(endpoint, sim_id=sim_id) as observer:
