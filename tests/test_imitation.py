@@ -175,7 +175,7 @@ def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_
     # With the privileged teacher, which also runs that path end to end through a simulator.
     run = tmp_path / "run"
     process = subprocess.Popen(
-        [sys.executable, "-m", "covrl", "imitate", "--steps", "400000", "--rounds", "50", "--n-envs", "8",
+        [sys.executable, "-m", "covrl", "imitate", "--steps", "100000", "--rounds", "50", "--n-envs", "8",
          "--epochs", "1", "--seed", "0", "--teacher", "privileged", "--out", str(run)],
         cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as from a terminal
@@ -193,7 +193,7 @@ def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_
     saved = sorted((run / "checkpoints").glob("imitation_*_steps.zip"))
     assert len(saved) == 1
     model, settings = load_policy(saved[0])
-    assert len(settings["imitation"]["history"]) >= 1 and model.num_timesteps >= 8000
+    assert len(settings["imitation"]["history"]) >= 1 and model.num_timesteps >= 2000  # rounds of 2000 steps
     # The privileged teacher read each episode's layout from the simulator's reset blocks.
     assert settings["imitation"]["teacher"] == "privileged" and settings["imitation"]["history"][0]["success"] > 0.9
 
