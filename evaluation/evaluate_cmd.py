@@ -23,6 +23,7 @@ from evaluation.episodes import write_trajectories
 from evaluation.metrics import episode_metrics, summarize
 from evaluation.report import format_table, write_csv
 from evaluation.runner import Evaluation, SessionLike, evaluate
+from rules.episode import episode_cap
 from rules.scenarios import Scenario, read_scenarios
 
 
@@ -54,8 +55,8 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     parser.add_argument("--csv", metavar="OUT", help="write one CSV row per episode")
     parser.add_argument("--trajectories", metavar="OUT", help="write one JSON line per episode (positions and actions)")
     parser.add_argument("--deterministic", action="store_true", help="policies take their most likely action instead of sampling")
-    parser.add_argument("--num-envs", type=int, default=64, metavar="N", help="scenarios played at once (default %(default)s)")
-    parser.add_argument("--max-steps", type=int, default=500, metavar="N", help="episode cap (default %(default)s, the paper's)")
+    parser.add_argument("--num-envs", type=int, default=64, metavar="N", help="the most scenarios played at once (default %(default)s; fewer when the simulator refuses that many on a large grid)")
+    parser.add_argument("--max-steps", type=int, metavar="N", help="episode cap (default: the grid's, 500 steps per 81 cells rounded up: the paper's 500 on 9 x 9)")
     parser.add_argument("--initial-coverage", choices=("start", "window"), default="start", help="coverage at reset for built-in agents (default %(default)s, the paper's); policies use their training setting")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random agent and of policies' sampled actions (default %(default)s)")
     parser.set_defaults(func=run_eval, agents=None)
@@ -78,7 +79,7 @@ def run_eval(args: argparse.Namespace) -> int:
         return _usage("give at least one --model PATH or --agent NAME (see --list-agents)")
     if not args.scenarios:
         return _usage("give --scenarios FILE, e.g. --scenarios scenarios/open-100.jsonl")
-    if args.num_envs < 1 or args.max_steps < 1:
+    if args.num_envs < 1 or (args.max_steps is not None and args.max_steps < 1):
         return _usage("--num-envs and --max-steps must be positive")
     try:
         scenarios = read_scenarios(args.scenarios)
@@ -103,7 +104,8 @@ def run_eval(args: argparse.Namespace) -> int:
         metrics = [episode_metrics(e, scenarios[e.scenario]) for e in result.episodes]
         rows.extend(zip(result.episodes, metrics))
         summaries.append(summarize(result.agent, metrics))
-    print(f"{args.scenarios}: {len(scenarios)} scenarios, one episode each, max {args.max_steps} steps")
+    cap = episode_cap(scenarios[0].width, scenarios[0].height) if args.max_steps is None else args.max_steps
+    print(f"{args.scenarios}: {len(scenarios)} scenarios, one episode each, max {cap} steps")
     if summaries:
         print(format_table(summaries))
     for failure in failed:  # the rows that could not be evaluated, one line each
@@ -167,7 +169,7 @@ def run_agents(
     sim_id: str | None = None,
     zenoh_config: str | None = None,
     num_envs: int = 64,
-    max_steps: int = 500,
+    max_steps: int | None = None,
 ) -> list[Evaluation]:
     """Evaluate each agent in its own session on one simulator (a local process unless ``connect``).
 
@@ -189,7 +191,7 @@ def run_agent_rows(
     sim_id: str | None = None,
     zenoh_config: str | None = None,
     num_envs: int = 64,
-    max_steps: int = 500,
+    max_steps: int | None = None,
 ) -> list[Evaluation | AgentFailure]:
     """Evaluate each agent in its own session on one simulator (a local process unless ``connect``).
 

@@ -19,6 +19,8 @@ import numpy as np
 
 from agents.batch import Agent
 from evaluation.episodes import Episode
+from protocol.errors import ProtocolError
+from rules.episode import episode_cap
 from rules.scenarios import Scenario
 
 
@@ -38,20 +40,21 @@ class SessionLike(Protocol):
         """Close the session."""
 
 
-def session_settings(agent: Agent, scenarios: Sequence[Scenario], num_envs: int = 64, max_steps: int = 500) -> dict[str, Any]:
+def session_settings(agent: Agent, scenarios: Sequence[Scenario], num_envs: int = 64, max_steps: int | None = None) -> dict[str, Any]:
     """The ``create`` settings of an evaluation session.
 
     :param agent: the agent (adds the observation and reward presets it needs).
     :param scenarios: the layouts, one episode each.
     :param num_envs: environments stepped together (at most one per scenario).
-    :param max_steps: episode cap.
+    :param max_steps: episode cap (default: the grid's :func:`~rules.episode.episode_cap`, 500 on 9 x 9).
     """
+    width, height = scenarios[0].width, scenarios[0].height
     return {
         "scenarios": [s.to_dict() for s in scenarios],
-        "width": scenarios[0].width,
-        "height": scenarios[0].height,
+        "width": width,
+        "height": height,
         "num_envs": max(1, min(num_envs, len(scenarios))),
-        "max_steps": max_steps,
+        "max_steps": episode_cap(width, height) if max_steps is None else max_steps,
         "autoreset": True,
         **agent.session_settings(),
     }
@@ -76,27 +79,47 @@ def evaluate(
     agent: Agent,
     scenarios: Sequence[Scenario],
     num_envs: int = 64,
-    max_steps: int = 500,
+    max_steps: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> Evaluation:
     """Open a session for ``agent``, play every scenario once, close the session.
 
+    A simulator bounds what one request may cost (covrl's: PROTOCOL.md 4.2, a work budget), so a
+    session of many environments on a large grid may be refused with ``invalid_settings``: then
+    the session is asked for again with half the environments, down to one (the results do not
+    depend on how many play at once).
+
     :param open_session: creates a session from settings, e.g. ``lambda s: client.create(**s)``.
     :param agent: the agent.
     :param scenarios: the layouts (all of one grid size).
-    :param num_envs: environments stepped together.
-    :param max_steps: episode cap.
+    :param num_envs: the most environments stepped together.
+    :param max_steps: episode cap (default: the grid's :func:`~rules.episode.episode_cap`).
     :param progress: called with the number of episodes finished, after each step that ends one.
     :return: the episodes (one per scenario, in scenario order) and the session's settings.
     """
     if not scenarios:
         raise ValueError("no scenarios to evaluate on; pass a scenario file with at least one layout")
-    session = open_session(session_settings(agent, scenarios, num_envs, max_steps))
+    session = open_fitting(open_session, session_settings(agent, scenarios, num_envs, max_steps))
     try:
         episodes = run_episodes(session, agent, scenarios, progress)
     finally:
         session.close()
     return Evaluation(agent.name, dict(session.settings), episodes)
+
+
+def open_fitting(open_session: Callable[[dict[str, Any]], SessionLike], settings: dict[str, Any]) -> SessionLike:
+    """``open_session(settings)``, halving ``settings["num_envs"]`` while the simulator refuses the
+    settings (``invalid_settings``) and more than one environment is asked for.
+
+    :raises ProtocolError: the refusal of one environment, or any other error.
+    """
+    while True:
+        try:
+            return open_session(settings)
+        except ProtocolError as exc:
+            if exc.code != "invalid_settings" or settings["num_envs"] <= 1:
+                raise
+            settings = {**settings, "num_envs": settings["num_envs"] // 2}
 
 
 class _Track:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from agents.batch import make_agent
+from conftest import RawClient
 from covrl.cli import main
 from evaluation.episodes import read_trajectories
 from evaluation.metrics import episode_metrics
@@ -189,3 +190,26 @@ def test_the_repo_scenario_sets_are_what_the_readme_commands_write(tmp_path):
         expected = [random_layout(rng, 9, 9, obstacles, completable=True) for _ in range(count)]
         assert read_scenarios(REPO_ROOT / "scenarios" / f"{name}.jsonl") == expected
         assert f"--count {count} --seed {seed}" in " ".join(readme.split())
+
+
+def test_eval_on_a_large_grid_fits_its_session_to_the_simulators_budget_and_caps_episodes_by_the_grid(tmp_path, start_sim_server):
+    # 16 x 16 layouts with 16 obstacles cost 1,256 work units each to reset: a budget of 3,000
+    # refuses the 8 environments asked for (and 4), and takes 2.
+    sim = start_sim_server("--max-request-work", "3000")
+    rng = np.random.default_rng(16)
+    scenario_file = tmp_path / "grid16.jsonl"
+    write_scenarios(scenario_file, [random_layout(rng, 16, 16, 16, completable=True) for _ in range(5)])
+    command = [
+        sys.executable, "-m", "covrl", "eval", "--agent", "rollout", "--scenarios", str(scenario_file),
+        "--num-envs", "8", "--connect", sim.endpoint, "--sim", sim.sim_id, "--csv", str(tmp_path / "episodes.csv"),
+    ]  # fmt: skip
+    done = subprocess.run(command, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "max 1581 steps" in done.stdout  # the grid's cap: 500 steps per 81 cells, not the 9 x 9 grid's 500
+    episodes = list(csv.DictReader((tmp_path / "episodes.csv").open()))
+    assert sorted(int(e["scenario"]) for e in episodes) == list(range(5))
+    assert all(e["success"] == "1" for e in episodes)
+    with RawClient(sim.endpoint, sim.sim_id) as client:  # the 8 environments asked for do not fit
+        settings = {"scenarios": [s.to_dict() for s in read_scenarios(scenario_file)], "num_envs": 8}
+        refused = client.request("create", {"client": client.client_id, "settings": settings})
+    assert refused.code == "invalid_settings" and "work units" in refused.value["message"]

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from protocol.errors import ProtocolError
+from rules.episode import episode_cap
 from rules.rays import RAY_NAMES
 from sim_server.settings import WorldSettings
 from sim_server.world import CoverageWorld
@@ -272,3 +273,11 @@ def test_an_obstacle_range_draws_every_count_in_it():
     assert world.settings.to_dict()["obstacles"] == [0, 3]
     with pytest.raises(ProtocolError, match="obstacles high"):
         WorldSettings.from_dict({"obstacles": [5, 2]})
+
+
+def test_the_episode_cap_keeps_the_papers_steps_per_cell_on_every_grid():
+    assert episode_cap(9, 9) == 500  # the paper's
+    assert (episode_cap(16, 16), episode_cap(32, 32), episode_cap(12, 7)) == (1581, 6321, 519)
+    assert all(episode_cap(w, h) * 81 >= 500 * w * h > (episode_cap(w, h) - 1) * 81 for w in range(2, 40) for h in (2, 9, 33))
+    with pytest.raises(ValueError, match="positive"):
+        episode_cap(0, 9)

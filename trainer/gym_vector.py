@@ -61,7 +61,8 @@ class CoverageVectorEnv(VectorEnv):
         starts with scenario ``g`` (wrapping).
     :param observation: observation preset name.
     :param reward: reward preset name.
-    :param max_steps: episode cap; reaching it truncates the episode.
+    :param max_steps: episode cap; reaching it truncates the episode (default: the grid's,
+        :func:`rules.episode.episode_cap`: 500 on 9 x 9).
     :param sim_id: the simulator to use with ``connect`` (default: the first one found).
     :param client: one open client to use (left open by :meth:`close`).
     :param clients: several open clients, one per simulator, to split the environments over.
@@ -83,7 +84,7 @@ class CoverageVectorEnv(VectorEnv):
         scenarios: list[dict[str, Any]] | None = None,
         observation: str = "paper",
         reward: str = "paper",
-        max_steps: int = 500,
+        max_steps: int | None = None,
         sim_id: str | None = None,
         client: SimClient | None = None,
         clients: Sequence[SimClient] | None = None,

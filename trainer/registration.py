@@ -21,6 +21,6 @@ def register_envs() -> None:
         id=ENV_ID,
         entry_point="trainer.remote_env:RemoteCoverageEnv",
         vector_entry_point="trainer.gym_vector:CoverageVectorEnv",
-        # The simulator truncates episodes itself (max_steps, 500 by default): no TimeLimit wrapper.
+        # The simulator truncates episodes itself (max_steps, the grid's rules.episode.episode_cap by default): no TimeLimit wrapper.
         max_episode_steps=None,
     )

@@ -16,6 +16,7 @@ import numpy as np
 
 from agents.spaces import to_gym_space
 from protocol.client import SimClient
+from rules.episode import episode_cap
 from trainer.env_resources import EnvResources
 from trainer.episode_view import RENDER_MODES, EpisodeView
 
@@ -31,7 +32,7 @@ def env_settings(
     scenarios: list[dict[str, Any]] | None = None,
     observation: str = "paper",
     reward: str = "paper",
-    max_steps: int = 500,
+    max_steps: int | None = None,
     completable: bool = False,
     initial_coverage: str = "start",
 ) -> dict[str, Any]:
@@ -39,6 +40,7 @@ def env_settings(
     Collect the world settings of PROTOCOL.md 4.2 that the trainer's environments share.
 
     With ``scenarios``, ``width`` and ``height`` are the scenarios' own (they must all share one size).
+    Without ``max_steps`` the cap is the grid's :func:`~rules.episode.episode_cap` (500 on 9 x 9).
 
     :return: a dict usable both as ``create`` settings and as keyword arguments of
         :class:`RemoteCoverageEnv` / :class:`trainer.vec_env.RemoteVecEnv`.
@@ -51,7 +53,7 @@ def env_settings(
         "obstacles": int(obstacles) if np.ndim(obstacles) == 0 else [int(n) for n in obstacles],
         "scenarios": scenarios,
         "seed": None if seed is None else int(seed),
-        "max_steps": int(max_steps),
+        "max_steps": episode_cap(int(width), int(height)) if max_steps is None else int(max_steps),
         "observation": observation,
         "reward": reward,
         "completable": bool(completable),
@@ -125,7 +127,8 @@ class RemoteCoverageEnv(gym.Env):
         they set the grid size.
     :param observation: observation preset name.
     :param reward: reward preset name.
-    :param max_steps: episode cap; reaching it truncates the episode.
+    :param max_steps: episode cap; reaching it truncates the episode (default: the grid's,
+        :func:`rules.episode.episode_cap`: 500 on 9 x 9).
     :param sim_id: id of the simulator to use (default: the first one discovered).
     :param client: an open :class:`protocol.client.SimClient` to use instead of opening one;
         it is left open by :meth:`close`.
@@ -150,7 +153,7 @@ class RemoteCoverageEnv(gym.Env):
         scenarios: list[dict[str, Any]] | None = None,
         observation: str = "paper",
         reward: str = "paper",
-        max_steps: int = 500,
+        max_steps: int | None = None,
         sim_id: str | None = None,
         client: SimClient | None = None,
         completable: bool = False,

@@ -63,7 +63,8 @@ class RemoteVecEnv(VecEnv):
         with scenario ``g`` (wrapping).
     :param observation: observation preset name.
     :param reward: reward preset name.
-    :param max_steps: episode cap; reaching it truncates the episode.
+    :param max_steps: episode cap; reaching it truncates the episode (default: the grid's,
+        :func:`rules.episode.episode_cap`: 500 on 9 x 9).
     :param sim_id: id of the simulator to use with ``connect``.
     :param client: one open :class:`protocol.client.SimClient` to use (left open by :meth:`close`).
     :param clients: several open clients, one per simulator, to spread the environments over.
@@ -82,7 +83,7 @@ class RemoteVecEnv(VecEnv):
         scenarios: list[dict[str, Any]] | None = None,
         observation: str = "paper",
         reward: str = "paper",
-        max_steps: int = 500,
+        max_steps: int | None = None,
         sim_id: str | None = None,
         client: SimClient | None = None,
         clients: Sequence[SimClient] | None = None,
