@@ -261,3 +261,46 @@ def test_grid_size_options_and_environment_settings_given_as_hyperparameters(tmp
         run_training(algo="ppo", overrides=["width=12"], out=tmp_path / "x", verbose=0)
     with pytest.raises(UsageError, match="--width 12 does not match the checkpoint being resumed"):
         run_training(resume=MODELS[0], width=12, verbose=0)
+
+
+def test_the_gymnasium_faces_compute_the_egocentric_observation_agent_side_on_a_paper_only_simulator(sims):
+    import gymnasium as gym
+
+    from trainer.remote_env import RemoteCoverageEnv
+
+    layouts = [s.to_dict() for s in read_scenarios(REPO_ROOT / "scenarios" / "obstacles5-100.jsonl")[:6]]
+    actions = np.random.default_rng(4).integers(0, 4, size=(40, 3))
+    endpoint, sim_id = sims["minimal"]
+    ours = gym.make_vec("covrl/Coverage-v0", num_envs=3, connect=endpoint, sim_id=sim_id, scenarios=layouts, observation="egocentric")
+    # the reference: covrl's own simulator computing the preset itself
+    reference = RemoteVecEnv(3, connect=sims["covrl"][0], sim_id=sims["covrl"][1], scenarios=layouts, observation="egocentric")
+    try:
+        assert ours.single_observation_space == reference.observation_space
+        obs, info = ours.reset()
+        assert np.array_equal(obs, reference.reset())
+        ended = 0
+        for row in actions:
+            obs, _, terminated, truncated, info = ours.step(row)
+            expected, _, dones, infos = reference.step(row)
+            assert np.array_equal(obs, expected)
+            for g in np.flatnonzero(dones):
+                assert np.array_equal(info["final_obs"][g], infos[g]["terminal_observation"])
+            assert np.array_equal(info["action_mask"], reference.action_masks()) and np.array_equal(ours.action_masks(), reference.action_masks())
+            ended += int(dones.sum())
+        assert ended > 0  # the random moves collide: episodes ended and the memories restarted
+    finally:
+        ours.close()
+        reference.close()
+
+    single = gym.make("covrl/Coverage-v0", connect=endpoint, sim_id=sim_id, scenarios=layouts[:1], observation="egocentric")
+    direct = RemoteCoverageEnv(connect=sims["covrl"][0], sim_id=sims["covrl"][1], scenarios=layouts[:1], observation="egocentric")
+    try:
+        assert np.array_equal(single.reset()[0], direct.reset()[0])
+        for action in actions[:10, 0]:
+            step, expected = single.step(int(action)), direct.step(int(action))
+            assert np.array_equal(step[0], expected[0]) and step[2:4] == expected[2:4]
+            if step[2] or step[3]:
+                break
+    finally:
+        single.close()
+        direct.close()

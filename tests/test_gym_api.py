@@ -39,7 +39,7 @@ def assert_numpy_info(info: dict) -> None:
 def test_the_id_is_registered_with_both_entry_points():
     assert trainer.ENV_ID == ENV_ID
     spec = gym.spec(ENV_ID)
-    assert spec.entry_point == "trainer.remote_env:RemoteCoverageEnv"
+    assert spec.entry_point == "trainer.memory:make_coverage_env"  # RemoteCoverageEnv, in a RobotMemoryEnv for egocentric and local
     assert spec.vector_entry_point == "trainer.gym_vector:CoverageVectorEnv"
 
 

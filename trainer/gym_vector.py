@@ -23,6 +23,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
 from protocol.client import SimClient
 from trainer.env_resources import EnvResources
 from trainer.remote_env import Obstacles
@@ -59,7 +60,9 @@ class CoverageVectorEnv(VectorEnv):
     :param height: grid height in cells.
     :param scenarios: explicit Scenario maps (they set the grid size); environment ``g``
         starts with scenario ``g`` (wrapping).
-    :param observation: observation preset name.
+    :param observation: observation preset name; ``egocentric`` and ``local`` are computed here,
+        by the robots' memories (:class:`agents.memory.RobotMemory`), from the simulator's paper
+        observation, so that any simulator with the paper's sensors serves them.
     :param reward: reward preset name.
     :param max_steps: episode cap; reaching it truncates the episode (default: the grid's,
         :func:`rules.episode.episode_cap`: 500 on 9 x 9).
@@ -110,7 +113,7 @@ class CoverageVectorEnv(VectorEnv):
                 width=width,
                 height=height,
                 scenarios=scenarios,
-                observation=observation,
+                observation="paper" if observation in AGENT_SIDE_OBSERVATIONS else observation,
                 reward=reward,
                 max_steps=max_steps,
                 clients=clients if clients is not None else [resources.client],
@@ -128,7 +131,13 @@ class CoverageVectorEnv(VectorEnv):
         self.local_simulator = resources.local
         self.num_envs = int(num_envs)
         self.settings = self._vec.settings
+        self.observation = observation
+        self._memory: RobotMemory | None = None
         self.single_observation_space: Space = self._vec.observation_space
+        if observation in AGENT_SIDE_OBSERVATIONS:
+            settings = self._vec.settings
+            self._memory = RobotMemory(int(num_envs), settings["width"], settings["height"], settings["initial_coverage"])
+            self.single_observation_space = self._memory.observation_space(observation)
         self.single_action_space: Space = self._vec.action_space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
@@ -162,7 +171,8 @@ class CoverageVectorEnv(VectorEnv):
                 self._np_random, self._np_random_seed = seeding.np_random(int(seed))
         replies = self._vec._map(lambda session, session_seed: session.reset(seed=session_seed), seeds)
         order = np.concatenate([offset + np.asarray(reply["index"], dtype=np.int64) for offset, reply in zip(self._vec.offsets, replies)])
-        obs = np.empty((self.num_envs, *self.single_observation_space.shape), dtype=self.single_observation_space.dtype)
+        wire = self._vec.observation_space  # the simulator's (the paper's when the memories observe)
+        obs = np.empty((self.num_envs, *wire.shape), dtype=wire.dtype)
         obs[order] = self._concat(replies, "obs")
         infos: dict[str, Any] = {}
         for key in (*STEP_INFO_KEYS, "coverable"):
@@ -177,6 +187,9 @@ class CoverageVectorEnv(VectorEnv):
         infos["_scenario"] = self._all.copy()
         if "action_mask" in infos:
             self._masks = infos["action_mask"].copy()
+        if self._memory is not None:
+            self._memory.reset(obs)
+            obs = self._remembered(infos)
         return obs, infos
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
@@ -207,6 +220,8 @@ class CoverageVectorEnv(VectorEnv):
             self._masks = infos["action_mask"].copy()
         if any(reply.get("final") is not None for reply in replies):
             self._add_finals(infos, replies)
+        if self._memory is not None:
+            obs = self._remember(acts, obs, infos)
         return obs, rewards, terminated, truncated, infos
 
     def action_masks(self) -> np.ndarray:
@@ -268,6 +283,29 @@ class CoverageVectorEnv(VectorEnv):
         self._release()
 
     # --- helpers --------------------------------------------------------------------
+
+    def _remember(self, actions: np.ndarray, obs: np.ndarray, infos: dict[str, Any]) -> np.ndarray:
+        """Feed the step's paper observations to the memories (an ended episode's last one first,
+        then the next episode's first one) and return what the memories show; ``final_obs`` too."""
+        assert self._memory is not None
+        ended = infos.get("_final_obs", np.zeros(self.num_envs, dtype=bool))
+        last = obs.copy()
+        for g in np.flatnonzero(ended):
+            last[g] = infos["final_obs"][g]
+        self._memory.step(actions, last)
+        if ended.any():
+            rows = np.flatnonzero(ended)
+            for g, remembered in zip(rows, self._memory.observe(self.observation, rows)):
+                infos["final_obs"][g] = remembered
+            self._memory.reset(obs[rows], index=rows)
+        return self._remembered(infos)
+
+    def _remembered(self, infos: dict[str, Any]) -> np.ndarray:
+        """The memories' observations; their masks are the ``action_mask`` info and :meth:`action_masks`."""
+        assert self._memory is not None
+        self._masks = self._memory.action_mask()
+        infos["action_mask"], infos["_action_mask"] = self._masks.copy(), self._all.copy()
+        return self._memory.observe(self.observation)
 
     def _add_finals(self, infos: dict[str, Any], replies: list[dict[str, Any]]) -> None:
         """Put the ended episodes' last observations and infos in ``final_obs`` / ``final_info``, the new layouts in ``scenario``."""

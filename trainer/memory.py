@@ -23,6 +23,7 @@ import numpy as np
 
 from agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
 from rules.observation import PAPER_SIZE
+from trainer.remote_env import RemoteCoverageEnv
 
 
 def simulator_settings(settings: dict[str, Any]) -> dict[str, Any]:
@@ -52,6 +53,20 @@ def setting(env: Any, key: str, given: Any, default: Any) -> Any:
     if given is not None:
         return given
     return (getattr(env, "settings", None) or {}).get(key, default)
+
+
+def make_coverage_env(observation: str = "paper", **kwargs: Any) -> gym.Env:
+    """The environment ``gymnasium.make("covrl/Coverage-v0", ...)`` builds.
+
+    :param observation: a preset of the simulator, or one the agent computes (``egocentric``,
+        ``local``): then a :class:`~trainer.remote_env.RemoteCoverageEnv` on the paper's
+        observation inside a :class:`RobotMemoryEnv`, so that any simulator with the paper's
+        sensors serves it.
+    :param kwargs: the other arguments of :class:`~trainer.remote_env.RemoteCoverageEnv`.
+    """
+    if observation in AGENT_SIDE_OBSERVATIONS:
+        return RobotMemoryEnv(RemoteCoverageEnv(observation="paper", **kwargs), observation)
+    return RemoteCoverageEnv(observation=observation, **kwargs)
 
 
 class RobotMemoryEnv(gym.Wrapper):
