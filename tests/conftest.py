@@ -14,11 +14,13 @@ Fixtures
 
 Helpers (import them with ``from conftest import ...``)
     :func:`free_port`, :func:`unique_id`, :func:`wait_for_simulator`, :func:`rpc`,
-    :class:`RawClient` (a minimal protocol client built from raw Zenoh + ``protocol.codec``).
+    :class:`RawClient` (a minimal protocol client built from raw Zenoh + ``protocol.codec``),
+    :func:`covrl_in_process` (a ``covrl`` command run by this interpreter, for refusals).
 """
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import queue
 import secrets
@@ -278,3 +280,26 @@ class RawClient:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def covrl_in_process(capfd: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    """Run ``covrl ARGS`` in this interpreter and return ``(exit code, stdout, stderr)``.
+
+    For commands that are refused before they start anything: it saves the 3 s or so of a new
+    interpreter loading torch. ``capfd`` (not ``capsys``: a command may register faulthandler on
+    stderr's file descriptor) captures the output. The signal handlers a command installs
+    (SIGTERM, SIGUSR1) are put back afterwards.
+    """
+    from covrl.cli import main
+
+    sigterm = signal.getsignal(signal.SIGTERM)
+    capfd.readouterr()  # only this command's output
+    try:
+        code = main(list(args))
+    except SystemExit as exc:  # argparse's refusals
+        code = exc.code if isinstance(exc.code, int) else 2
+    finally:
+        signal.signal(signal.SIGTERM, sigterm)
+        faulthandler.unregister(signal.SIGUSR1)
+    out = capfd.readouterr()
+    return code, out.out, out.err

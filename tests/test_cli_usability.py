@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO_ROOT, free_port
+from conftest import REPO_ROOT, covrl_in_process, free_port
 from covrl import __version__
 from covrl.cli import build_parser
 from trainer.hyperparams import HyperparamError, resolve_hyperparams
@@ -42,17 +42,18 @@ def test_training_prints_a_few_progress_lines_and_sends_sb3_tables_to_the_log_an
     assert list((run / "tb").glob("events.out.tfevents.*"))
 
 
-def test_eval_every_without_eval_scenarios_is_refused_in_one_line(tmp_path):
-    result = covrl("train", "--algo", "ppo", "--steps", "64", "--eval-every", "32", "--connect",
-                   f"tcp/127.0.0.1:{free_port()}", "--out", str(tmp_path / "run"))  # fmt: skip
-    assert result.returncode == 2
-    assert "--eval-every needs --eval-scenarios" in result.stderr and "Traceback" not in result.stderr
+def test_eval_every_without_eval_scenarios_is_refused_in_one_line(tmp_path, capfd):
+    code, _, err = covrl_in_process(capfd, "train", "--algo", "ppo", "--steps", "64", "--eval-every", "32", "--connect",
+                                    f"tcp/127.0.0.1:{free_port()}", "--out", str(tmp_path / "run"))  # fmt: skip
+    assert code == 2
+    assert "--eval-every needs --eval-scenarios" in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
 
 
-def test_a_mistyped_option_gets_a_suggestion():
-    result = covrl("train", "--algorithm", "ppo", timeout=60)
-    assert result.returncode == 2
-    assert "unrecognized arguments: --algorithm ppo" in result.stderr and "did you mean --algo?" in result.stderr
+def test_a_mistyped_option_gets_a_suggestion(capfd):
+    code, _, err = covrl_in_process(capfd, "train", "--algorithm", "ppo")
+    assert code == 2
+    assert "unrecognized arguments: --algorithm ppo" in err and "did you mean --algo?" in err
 
 
 def test_version():

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, covrl_in_process
 from agents.bitgrid import bit_grid
 from agents.checkpoints import load_policy, read_settings
 from agents.planners import RolloutPlanner
@@ -156,18 +156,18 @@ def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_tr
         (["--init", "no/such.zip"], "no/such.zip is not a readable checkpoint zip"),
     ],
 )
-def test_covrl_imitate_refuses_bad_arguments_with_a_message_naming_them(tmp_path, args, message):
-    done = covrl("imitate", "--out", str(tmp_path / "run"), *args, timeout=60)
-    assert done.returncode == 2
-    assert message in done.stderr
+def test_covrl_imitate_refuses_bad_arguments_with_a_message_naming_them(tmp_path, capfd, args, message):
+    code, _, err = covrl_in_process(capfd, "imitate", "--out", str(tmp_path / "run"), *args)
+    assert code == 2
+    assert message in err
     assert not (tmp_path / "run").exists()  # nothing half-written
 
 
-def test_covrl_imitate_will_not_overwrite_a_run(tmp_path):
+def test_covrl_imitate_will_not_overwrite_a_run(tmp_path, capfd):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "settings.json").write_text("{}")
-    done = covrl("imitate", "--out", str(tmp_path / "run"), timeout=60)
-    assert done.returncode == 2 and "already holds a run" in done.stderr
+    code, _, err = covrl_in_process(capfd, "imitate", "--out", str(tmp_path / "run"))
+    assert code == 2 and "already holds a run" in err
     assert (tmp_path / "run" / "settings.json").read_text() == "{}"
 
 
