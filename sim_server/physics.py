@@ -1,12 +1,16 @@
 """The physical world of one environment, in pymunk.
 
 The robot is a kinematic circle and each obstacle a static circle (a robot-sized cylinder seen
-from above), both snapped to cell centres
+from above) on the space's static body, both snapped to cell centres
 (cell ``(x, y)`` has its centre at ``(x + 0.5, y + 0.5)``). The robot senses with eight rays
 (pymunk segment queries) from its centre, in the directions of :mod:`rules.rays`, each
 reaching the centre of the adjacent cell; a move is blocked when the robot's body, swept from
 its cell centre to the next one, touches an obstacle (a pymunk segment query with the robot's
 radius).
+
+A reset moves the obstacle discs of the previous layout to the new cells (adding any more it
+needs) instead of building new ones: building pymunk shapes is most of what a reset of a large
+grid costs.
 """
 
 from __future__ import annotations
@@ -27,10 +31,12 @@ ROBOT_RADIUS = 0.3
 _ROBOT = 0b01
 _OBSTACLE = 0b10
 _SEE_OBSTACLES = pymunk.ShapeFilter(mask=_OBSTACLE)
+# Where the discs a layout does not need wait: farther off the grid than any ray or move reaches.
+_PARKED = (-1000.0, -1000.0)
 
 
 class CellPhysics:
-    """One environment's pymunk space: a robot body and obstacle bodies on a grid.
+    """One environment's pymunk space: a robot body and obstacle discs on a grid.
 
     :param width: cells along x.
     :param height: cells along y.
@@ -44,7 +50,7 @@ class CellPhysics:
         robot_shape = pymunk.Circle(self.robot, ROBOT_RADIUS)
         robot_shape.filter = pymunk.ShapeFilter(categories=_ROBOT, mask=_OBSTACLE)
         self.space.add(self.robot, robot_shape)
-        self._obstacles: list[tuple[pymunk.Body, pymunk.Shape]] = []
+        self._obstacles: list[pymunk.Circle] = []  # discs on the static body, one per obstacle cell
 
     @staticmethod
     def centre(x: int, y: int) -> tuple[float, float]:
@@ -52,18 +58,27 @@ class CellPhysics:
         return (x + 0.5, y + 0.5)
 
     def load(self, obstacles: Iterable[tuple[int, int]], start: tuple[int, int]) -> None:
-        """Replace the obstacles with static discs on ``obstacles`` and put the robot on ``start``."""
-        for body, shape in self._obstacles:
-            self.space.remove(body, shape)
-        self._obstacles = []
-        for x, y in obstacles:
-            body = pymunk.Body(body_type=pymunk.Body.STATIC)
-            body.position = self.centre(x, y)
-            shape = pymunk.Circle(body, OBSTACLE_RADIUS)
-            shape.filter = pymunk.ShapeFilter(categories=_OBSTACLE)
-            self.space.add(body, shape)
-            self._obstacles.append((body, shape))
+        """Put static discs on ``obstacles`` (and nowhere else on the grid) and the robot on ``start``.
+
+        The discs of earlier layouts are moved, never removed (a pymunk space keeps memory for
+        every shape removed from it); those this layout does not need wait far off the grid.
+        """
+        cells = list(obstacles)
+        added = [self._disc(x, y) for x, y in cells[len(self._obstacles) :]]
+        if added:
+            self.space.add(*added)
+            self._obstacles += added
+        for shape, (x, y) in zip(self._obstacles, cells):
+            shape.unsafe_set_offset(self.centre(x, y))
+        for shape in self._obstacles[len(cells) :]:
+            shape.unsafe_set_offset(_PARKED)
+        self.space.reindex_static()  # the moved discs' bounding boxes
         self.place_robot(*start)
+
+    def _disc(self, x: int, y: int) -> pymunk.Circle:
+        shape = pymunk.Circle(self.space.static_body, OBSTACLE_RADIUS, self.centre(x, y))
+        shape.filter = pymunk.ShapeFilter(categories=_OBSTACLE)
+        return shape
 
     def place_robot(self, x: int, y: int) -> None:
         """Snap the robot's body to the centre of cell ``(x, y)``."""

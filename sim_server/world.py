@@ -185,9 +185,6 @@ class CoverageWorld:
     def _start_episode(self, i: int, scenario: Scenario) -> None:
         obstacles = scenario.obstacle_grid()
         x, y = scenario.start
-        if self.scenarios[i] is not None and self.scenarios[i].obstacles:
-            # A fresh pymunk space: one whose obstacles were removed kept ~1 KB per obstacle.
-            self._physics[i] = CellPhysics(self.settings.width, self.settings.height)
         self.scenarios[i] = scenario
         self.obstacles[i] = obstacles
         self._free_padded[i, 1:-1, 1:-1] = ~obstacles

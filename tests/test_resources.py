@@ -3,7 +3,7 @@
 - A memory budget for the whole simulator: with the default limits, creates are refused with
   ``limit_reached`` (naming the budget) before the simulator's RSS nears 2 GB; a closed session
   gives its share back.
-- Repeated dense resets do not grow memory (a reset builds a fresh pymunk space).
+- Repeated dense resets do not grow memory (a reset moves the obstacle discs it has, never removes them).
 - No shared-memory segment per connection: connections that send requests above Zenoh's 3 KB
   shared-memory threshold leave no 16 MiB mappings behind.
 - A Zenoh message cap that matches ``--max-request-bytes``: a 50 MB request is dropped by Zenoh

@@ -232,16 +232,17 @@ def test_egocentric_observation_is_centred_on_the_robot():
 
 
 def test_pymunk_rays_and_sweeps_agree_with_the_layout_everywhere():
-    """Every ray reading and every blocked move, on every cell of many random layouts."""
+    """Every ray reading and every blocked move, on every cell of many random layouts, in one
+    space whose discs each new layout moves (more obstacles than before, fewer, none)."""
     from rules.rays import RAY_DIRECTIONS
     from rules.scenarios import random_layout
     from sim_server.physics import CellPhysics
 
     rng = np.random.default_rng(5)
-    for _ in range(20):
-        s = random_layout(rng, 9, 9, 20)
+    physics = CellPhysics(9, 9)
+    for count in (20, 30, 5, 0, 25, 12, 30, 1, 18, 20, 3, 28):
+        s = random_layout(rng, 9, 9, count)
         grid = s.obstacle_grid()
-        physics = CellPhysics(9, 9)
         physics.load(s.obstacles, s.start)
 
         def truth(x, y):
