@@ -106,7 +106,7 @@ def test_render_draws_the_grid_as_an_image_and_as_text(sim_server):
 
 
 def test_render_frames_feed_gymnasium_video_wrappers(sim_server, tmp_path):
-    """RecordVideo needs moviepy; RenderCollection (the same frames, kept in memory) does not."""
+    """RenderCollection keeps the frames in memory; RecordVideo encodes them (with moviepy, of the test extra)."""
     endpoint, sim_id = sim_server
     env = gym.wrappers.RenderCollection(gym.make(ENV_ID, connect=endpoint, sim_id=sim_id, max_steps=3, render_mode="rgb_array"))
     try:
@@ -117,18 +117,16 @@ def test_render_frames_feed_gymnasium_video_wrappers(sim_server, tmp_path):
     finally:
         env.close()
     assert len(frames) == 4 and all(frame.dtype == np.uint8 for frame in frames)
-    try:
-        import moviepy  # noqa: F401
-    except ModuleNotFoundError:
-        return  # RecordVideo refuses to start without moviepy; the frames above are what it would encode
-    video = gym.wrappers.RecordVideo(gym.make(ENV_ID, connect=endpoint, sim_id=sim_id, max_steps=3, render_mode="rgb_array"), str(tmp_path))
+    videos = tmp_path / "videos"
+    video = gym.wrappers.RecordVideo(gym.make(ENV_ID, connect=endpoint, sim_id=sim_id, max_steps=3, render_mode="rgb_array"), str(videos))
     try:
         video.reset(seed=0)
         for action in (0, 2, 1):
             video.step(action)
     finally:
         video.close()
-    assert list(tmp_path.glob("*.mp4"))
+    (clip,) = videos.glob("*.mp4")
+    assert clip.stat().st_size > 1000  # an encoded clip of the episode's four frames
 
 
 def test_make_vec_is_one_batched_session_with_same_step_autoreset(sim_server):
