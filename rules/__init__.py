@@ -8,7 +8,9 @@ every side of the system reads the same definitions:
 - :mod:`rules.observation`: the layout of the ``paper`` observation and the ``egocentric`` window;
 - :mod:`rules.scenarios`: layouts (:class:`~rules.scenarios.Scenario`), the paper's random
   generator, reachable and coverable cells, scenario files;
+- :mod:`rules.floors`: floor-like layouts (rooms with doorways, shelf aisles);
 - :mod:`rules.reward`: the paper's reward;
+- :mod:`rules.episode`: the episode cap of a grid;
 - :mod:`rules.bounds`: the lower bound on the steps of an episode;
 - :mod:`rules.files`: atomic file output.
 """

@@ -13,7 +13,9 @@ randomness from the ``rng`` they are given: the same seed draws the same layouts
   (east-west or north-south at random), with a free aisle around them and ``cross_aisles`` gaps
   through every row.
 
-Both may add ``furniture``: that many more obstacle cells drawn uniformly among the free ones.
+Both take the random generator ``rng`` (the only source of randomness), the grid's ``width`` and
+``height`` in cells, ``furniture`` (that many more obstacle cells drawn uniformly among the free
+ones) and ``max_tries`` (draws before giving up, with a ``ValueError`` that says what to change).
 """
 
 from __future__ import annotations
@@ -27,29 +29,16 @@ LAYOUTS = ("rooms", "aisles")
 
 
 def rooms_layout(
-    rng: np.random.Generator,
-    width: int,
-    height: int,
-    room: int = 6,
-    door: int = 1,
-    furniture: int = 0,
-    max_tries: int = 10_000,
+    rng: np.random.Generator, width: int, height: int, room: int = 6, door: int = 1, furniture: int = 0, max_tries: int = 10_000
 ) -> Scenario:
-    """Draw a floor of rooms joined by doorways.
+    """Draw a floor of rooms joined by doorways (``rng``, the grid size, ``furniture`` and
+    ``max_tries``: see the module docstring).
 
-    :param rng: the random generator (the only source of randomness).
-    :param width: grid width in cells.
-    :param height: grid height in cells.
     :param room: a region wider or taller than this many cells is cut by a wall (at least 3).
     :param door: doorway width in cells (at least 1).
-    :param furniture: extra obstacle cells drawn uniformly among the free cells.
     :raises ValueError: naming the parameter that makes no valid layout possible.
     """
-    if room < 3:
-        raise ValueError(f"room must be at least 3 cells, got {room}")
-    if door < 1:
-        raise ValueError(f"door must be at least 1 cell, got {door}")
-    _check_size(width, height)
+    _check(width, height, room=(room, 3), door=(door, 1))
 
     def draw() -> np.ndarray:
         grid = np.zeros((height, width), dtype=bool)
@@ -60,29 +49,16 @@ def rooms_layout(
 
 
 def aisles_layout(
-    rng: np.random.Generator,
-    width: int,
-    height: int,
-    pitch: int = 3,
-    cross_aisles: int = 1,
-    furniture: int = 0,
-    max_tries: int = 10_000,
+    rng: np.random.Generator, width: int, height: int, pitch: int = 3, cross_aisles: int = 1, furniture: int = 0, max_tries: int = 10_000
 ) -> Scenario:
-    """Draw a floor of shelf rows with aisles between them.
+    """Draw a floor of shelf rows with aisles between them (``rng``, the grid size, ``furniture``
+    and ``max_tries``: see the module docstring).
 
-    :param rng: the random generator (the only source of randomness).
-    :param width: grid width in cells.
-    :param height: grid height in cells.
     :param pitch: cells from one shelf row to the next (at least 2: a row and one aisle).
     :param cross_aisles: gaps through every row, at the same places in every row (at least 0).
-    :param furniture: extra obstacle cells drawn uniformly among the free cells.
     :raises ValueError: naming the parameter that makes no valid layout possible.
     """
-    if pitch < 2:
-        raise ValueError(f"pitch must be at least 2 cells, got {pitch}")
-    if cross_aisles < 0:
-        raise ValueError(f"cross_aisles must be at least 0, got {cross_aisles}")
-    _check_size(width, height)
+    _check(width, height, pitch=(pitch, 2), cross_aisles=(cross_aisles, 0))
 
     def draw() -> np.ndarray:
         across = bool(rng.integers(2))  # rows run east-west (True) or north-south
@@ -98,10 +74,14 @@ def aisles_layout(
     return _finish(rng, draw, furniture, max_tries, f"{width}x{height} aisles {pitch} cells apart")
 
 
-def _check_size(width: int, height: int) -> None:
+def _check(width: int, height: int, **least: tuple[int, int]) -> None:
+    """:raises ValueError: when a side is outside the grid sizes, or an option ``name=(value, lowest)`` below its lowest."""
     for name, value in (("width", width), ("height", height)):
         if not MIN_SIZE <= value <= MAX_SIZE:
             raise ValueError(f"{name} must be in {MIN_SIZE}..{MAX_SIZE}, got {value}")
+    for name, (value, lowest) in least.items():
+        if value < lowest:
+            raise ValueError(f"{name} must be at least {lowest}, got {value}")
 
 
 def _divide(rng: np.random.Generator, grid: np.ndarray, x0: int, y0: int, x1: int, y1: int, room: int, door: int) -> None:
