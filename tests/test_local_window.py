@@ -92,6 +92,7 @@ def test_frontier_distance_marks_cells_that_reach_no_useful_cell():
     assert frontier_distance(useful, passable)[0, 0].tolist() == [-1, -1, -1, 1, 0]
 
 
+@pytest.mark.timeout(900)  # a real training run and an evaluation: minutes on two shared cores
 def test_covrl_imitate_on_two_grid_sizes_gives_a_policy_covrl_eval_runs_on_a_16_by_16_set(tmp_path):
     run = tmp_path / "local"
     done = covrl("imitate", "--observation", "local", "--sizes", "9,16", "--density", "0-0.12", "--steps", "3200",
