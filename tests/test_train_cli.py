@@ -108,6 +108,7 @@ def test_ppo_run_with_a_local_simulator_then_resume(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     assert read_settings(run / "model.zip")["num_timesteps"] == 2048
     assert read_settings(run / "model.zip")["train_seconds"] > first["train_seconds"]  # adds up over resumes
+    assert read_settings(run / "model.zip")["seed"] == 1  # the run's seed, not forgotten by the resume
     assert (run / "checkpoints" / "step_000002048.zip").is_file()
     assert len(list((run / "tb").glob("events.out.tfevents.*"))) == 2  # same run directory, continued
 

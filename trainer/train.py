@@ -364,7 +364,7 @@ def run_training(
     :param all_sims: spread the environments over every simulator found at ``connect``.
     :param zenoh_config: Zenoh JSON5 configuration file (TLS, authentication, client mode) for
         reaching remote simulators; its endpoints are used when ``connect`` is ``None``.
-    :param seed: seed of the model and of the layouts (``None``: random).
+    :param seed: seed of the model and of the layouts (``None``: random; a resumed run keeps its own).
     :param out: run directory (default ``runs/<algo>-<obstacles>obs-<timestamp>``; the
         checkpoint's run directory when resuming).
     :param resume: a checkpoint to continue from; its algorithm, environment and
@@ -414,6 +414,7 @@ def run_training(
             raise UsageError(f"--out: a resumed run stays in its own directory ({run_dir_of(resume)})")
         algo, env_kwargs, hyperparams = stored["algo"], stored["env"], stored["hyperparams"]
         n_envs = n_envs or stored["n_envs"]
+        seed = stored.get("seed") if seed is None else seed  # the run keeps its seed unless told another
         steps = steps or stored["total_steps"]
         save_every = save_every or stored.get("save_every")
         run_dir = run_dir_of(resume)
