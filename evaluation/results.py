@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agents.batch import make_agent
-from agents.checkpoints import read_settings
 from evaluation.evaluate_cmd import load_model_agent, run_agents
 from evaluation.metrics import Summary, episode_metrics, summarize
 from evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
@@ -43,6 +42,8 @@ class ModelInfo:
     @classmethod
     def read(cls, path: Path) -> "ModelInfo":
         """The model at ``path``, from the settings its checkpoint carries."""
+        from agents.checkpoints import read_settings  # SB3 and torch: not for every covrl command's start
+
         settings = read_settings(path)
         env = settings.get("env", {})
         return cls(

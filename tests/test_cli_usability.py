@@ -61,6 +61,15 @@ def test_version():
     assert result.returncode == 0 and result.stdout.startswith(f"covrl {__version__} (protocol ")
 
 
+def test_building_the_command_line_loads_no_learning_library():
+    # covrl sim serve, router, sim list and --help start in a fraction of a second: torch and SB3
+    # load only in the commands that train or load a policy.
+    probe = "import sys; from covrl.cli import build_parser; build_parser(); print(sorted({'torch', 'stable_baselines3'} & set(sys.modules)))"
+    result = subprocess.run([sys.executable, "-c", probe], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
+
+
 def test_step_counts_take_scientific_notation_and_underscores():
     parser = build_parser()
     assert parser.parse_args(["train", "--steps", "1e4"]).steps == 10_000
