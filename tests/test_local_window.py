@@ -104,11 +104,12 @@ def test_covrl_imitate_on_two_grid_sizes_gives_a_policy_covrl_eval_runs_on_a_16_
     first = settings["imitation"]["history"][0]
     assert first["success_9"] > 0.9 and first["episodes"] > 0  # the teacher, playing on both sizes, covers its 9 x 9 layouts
     assert {"agreement_16", "success_16", "length_16"} <= set(first)
-    # The first 10 layouts of the 16 x 16 set: a barely trained policy may play every episode to the cap.
+    # The first 10 layouts of the 16 x 16 set: a barely trained policy may play every episode to the
+    # cap, so the cap is 200 steps (the grid's own is 1581).
     scenarios = tmp_path / "grid16-first10.jsonl"
     lines = (REPO_ROOT / "scenarios" / "grid16-obstacles16-100.jsonl").read_text().splitlines(keepends=True)
     scenarios.write_text("".join(lines[:10]))
-    evaluated = covrl("eval", "--model", str(run / "model.zip"), "--scenarios", str(scenarios), "--num-envs", "10")
+    evaluated = covrl("eval", "--model", str(run / "model.zip"), "--scenarios", str(scenarios), "--num-envs", "10", "--max-steps", "200")
     assert evaluated.returncode == 0, evaluated.stderr
     row = next(line for line in evaluated.stdout.splitlines() if line.startswith(str(run)))
     assert row.split()[1] == "10" and int(row.split()[-1]) == 0  # every scenario played; the mask: no collisions
