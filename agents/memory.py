@@ -162,6 +162,26 @@ class RobotMemory:
         self._check(index, covered)
         return collided
 
+    def step_autoreset(self, actions: np.ndarray, obs: np.ndarray, ended: np.ndarray, last: Sequence[np.ndarray], observation: str) -> np.ndarray:
+        """Record one step of every robot in autoresetting environments.
+
+        :param obs: the step's paper observations ``(num_envs, 11)``; for an ended episode, the next one's first.
+        :param ended: the robots whose episode ended in this step (indices).
+        :param last: their episodes' last paper observations, in the order of ``ended``.
+        :param observation: the observation to return for the ended episodes' last states.
+        :return: those observations ``(len(ended), ...)``; the ended robots' memories restart from ``obs``.
+        """
+        ended = np.asarray(ended, dtype=np.int64)
+        seen = np.array(obs, dtype=np.float32, copy=True)
+        for row, final in zip(ended, last):
+            seen[row] = final
+        self.step(actions, seen)
+        if not ended.size:
+            return np.zeros((0, *self.observation_space(observation).shape), dtype=np.float32)
+        remembered = self.observe(observation, ended)
+        self.reset(np.asarray(obs)[ended], ended)
+        return remembered
+
     # ------------------------------------------------------------------ helpers
 
     def _index(self, index: np.ndarray | Sequence[int] | None) -> np.ndarray:

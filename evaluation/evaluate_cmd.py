@@ -89,10 +89,9 @@ def run_eval(args: argparse.Namespace) -> int:
         agents = [_build_agent(kind, value, args) for kind, value in args.agents]
     except (OSError, ValueError) as exc:
         return _usage(str(exc))
+    cap = episode_cap(scenarios[0].width, scenarios[0].height) if args.max_steps is None else args.max_steps
     try:
-        results = run_agent_rows(
-            agents, scenarios, args.connect, args.sim, args.zenoh_config, args.num_envs, args.max_steps
-        )
+        results = run_agent_rows(agents, scenarios, args.connect, args.sim, args.zenoh_config, args.num_envs, cap)
     except (ProtocolError, RuntimeError) as exc:
         print(f"covrl eval: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, SimulatorUnreachable) else 1
@@ -104,7 +103,6 @@ def run_eval(args: argparse.Namespace) -> int:
         metrics = [episode_metrics(e, scenarios[e.scenario]) for e in result.episodes]
         rows.extend(zip(result.episodes, metrics))
         summaries.append(summarize(result.agent, metrics))
-    cap = episode_cap(scenarios[0].width, scenarios[0].height) if args.max_steps is None else args.max_steps
     print(f"{args.scenarios}: {len(scenarios)} scenarios, one episode each, max {cap} steps")
     if summaries:
         print(format_table(summaries))

@@ -288,16 +288,10 @@ class CoverageVectorEnv(VectorEnv):
         """Feed the step's paper observations to the memories (an ended episode's last one first,
         then the next episode's first one) and return what the memories show; ``final_obs`` too."""
         assert self._memory is not None
-        ended = infos.get("_final_obs", np.zeros(self.num_envs, dtype=bool))
-        last = obs.copy()
-        for g in np.flatnonzero(ended):
-            last[g] = infos["final_obs"][g]
-        self._memory.step(actions, last)
-        if ended.any():
-            rows = np.flatnonzero(ended)
-            for g, remembered in zip(rows, self._memory.observe(self.observation, rows)):
-                infos["final_obs"][g] = remembered
-            self._memory.reset(obs[rows], index=rows)
+        rows = np.flatnonzero(infos.get("_final_obs", np.zeros(self.num_envs, dtype=bool)))
+        ended = self._memory.step_autoreset(actions, obs, rows, [infos["final_obs"][g] for g in rows], self.observation)
+        for g, remembered in zip(rows, ended):
+            infos["final_obs"][g] = remembered
         return self._remembered(infos)
 
     def _remembered(self, infos: dict[str, Any]) -> np.ndarray:

@@ -375,15 +375,9 @@ class RobotMemoryVecEnv(VecEnvWrapper):
             self.memory.rays[:] = np.asarray(obs)[:, PAPER_RAYS] >= 0.5
         else:
             done = np.flatnonzero(dones)
-            last = np.array(obs, dtype=np.float32, copy=True)
-            for i in done:
-                last[i] = infos[i]["terminal_observation"]
-            self.memory.step(self._actions, last)
-            if done.size:
-                ended = self.memory.observe(self.observation, done)
-                for k, i in enumerate(done):
-                    infos[i]["terminal_observation"] = ended[k]
-                self.memory.reset(obs[done], done)
+            ended = self.memory.step_autoreset(self._actions, obs, done, [infos[i]["terminal_observation"] for i in done], self.observation)
+            for i, remembered in zip(done, ended):
+                infos[i]["terminal_observation"] = remembered
         self._actions = None
         masks = self.memory.action_mask()
         for i, info in enumerate(infos):
