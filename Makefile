@@ -14,10 +14,12 @@ DEMO_RUN := runs/demo-$(shell date +%Y%m%d-%H%M%S)
 install: $(VENV)/.installed
 
 # torch is pinned in pyproject.toml (CPU build); an unpinned torch can pull a multi-GB CUDA build.
+# setuptools notes that an editable install maps folders (covrl.trainer is ./trainer): covrl imports
+# only names under covrl, so the note does not apply and is silenced.
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[train,test]'
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install --quiet -e '.[train,test]'
 	touch $@
 
 demo: install

@@ -3,14 +3,14 @@
 Every agent sees only what the protocol gives (the paper's observation and the ``info`` position)
 and keeps the rest itself. Modules (one job each):
 
-- :mod:`agents.batch`: the agents ``covrl eval`` drives over a batch of environments (random,
+- :mod:`covrl.agents.batch`: the agents ``covrl eval`` drives over a batch of environments (random,
   the ``frontier`` and ``rollout`` planners, trained policies) and their registry;
-- :mod:`agents.planners`, :mod:`agents.robot_map`, :mod:`agents.bitgrid`: the classical planners,
+- :mod:`covrl.agents.planners`, :mod:`covrl.agents.robot_map`, :mod:`covrl.agents.bitgrid`: the classical planners,
   the robot's own map, and bit-mask cell sets;
-- :mod:`agents.memory`: the robot's memory built from the paper's observation, and the
-  observations computed from it (:mod:`agents.local_window`: the ``local`` one);
-- :mod:`agents.checkpoints`: saving and loading trained policies with their settings;
-- :mod:`agents.spaces`: the protocol's Space maps as gymnasium spaces.
+- :mod:`covrl.agents.memory`: the robot's memory built from the paper's observation, and the
+  observations computed from it (:mod:`covrl.agents.local_window`: the ``local`` one);
+- :mod:`covrl.agents.checkpoints`: saving and loading trained policies with their settings;
+- :mod:`covrl.agents.spaces`: the protocol's Space maps as gymnasium spaces.
 
-Agents reach a simulator only through :mod:`protocol`; the shared rules are :mod:`rules`.
+Agents reach a simulator only through :mod:`covrl.protocol`; the shared rules are :mod:`covrl.rules`.
 """

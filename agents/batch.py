@@ -5,8 +5,8 @@ step reply — and answers with one action per environment, so every row of an e
 measured through the same protocol. Every agent asks the simulator only for the ``paper``
 observation (or a preset of the simulator's own that a policy was trained on): a policy on the
 ``egocentric`` observation has it built from the paper's by its robots' memories
-(:class:`agents.memory.RobotMemory`), and so have the action masks, so any simulator that
-implements PROTOCOL.md runs every agent. The evaluation loop (:mod:`evaluation.runner`) calls
+(:class:`covrl.agents.memory.RobotMemory`), and so have the action masks, so any simulator that
+implements PROTOCOL.md runs every agent. The evaluation loop (:mod:`covrl.evaluation.runner`) calls
 
 0. :meth:`Agent.check_session` once the session is created (``covrl eval`` does), to refuse a
    session whose spaces do not fit the agent in one clear line;
@@ -24,10 +24,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-from agents.bitgrid import bit_grid
-from agents.planners import PLANNERS
-from agents.robot_map import RobotMap
-from rules.observation import PAPER_RAYS, PAPER_SIZE
+from covrl.agents.bitgrid import bit_grid
+from covrl.agents.planners import PLANNERS
+from covrl.agents.robot_map import RobotMap
+from covrl.rules.observation import PAPER_RAYS, PAPER_SIZE
 
 
 class Agent:
@@ -92,7 +92,7 @@ class PlannerAgent(Agent):
     """A classical online planner per environment, each with its own map (no prior map).
 
     Each robot builds its map from its positions (``info["position"]``) and its ray readings
-    (the ``paper`` observation), then a planner of :data:`agents.planners.PLANNERS` picks
+    (the ``paper`` observation), then a planner of :data:`covrl.agents.planners.PLANNERS` picks
     its move.
 
     :param planner: ``"frontier"`` or ``"rollout"``.
@@ -147,14 +147,14 @@ class PolicyAgent(Agent):
     """A trained SB3 policy, queried on the whole batch at once (``model.predict``).
 
     The session gives the ``paper`` observation whenever the policy's own is computed
-    agent-side (``egocentric``): the agent keeps a :class:`~agents.memory.RobotMemory` of each
+    agent-side (``egocentric``): the agent keeps a :class:`~covrl.agents.memory.RobotMemory` of each
     robot and feeds the policy what it builds, and a masked policy (sb3-contrib's
     ``MaskablePPO``) the memory's action masks (the same as the simulator's ``action_mask``,
     which a simulator need not send).
 
     :param model: an SB3 model (anything with ``predict(obs, deterministic=...)``).
     :param env_settings: the environment settings it was trained with (``settings["env"]`` of
-        :func:`agents.checkpoints.load_policy`); its observation and reward presets and its
+        :func:`covrl.agents.checkpoints.load_policy`); its observation and reward presets and its
         initial coverage rule are used.
     :param name: the row label.
     :param deterministic: take the most likely action instead of sampling.
@@ -165,7 +165,7 @@ class PolicyAgent(Agent):
     def __init__(
         self, model: Any, env_settings: dict[str, Any], name: str, deterministic: bool = False, seed: int | None = 0
     ) -> None:
-        from agents.memory import AGENT_SIDE_OBSERVATIONS
+        from covrl.agents.memory import AGENT_SIDE_OBSERVATIONS
 
         super().__init__(name)
         self.model = model
@@ -191,8 +191,8 @@ class PolicyAgent(Agent):
 
         :raises ValueError: naming both shapes and the grid the policy was trained on.
         """
-        from agents.memory import RobotMemory
-        from agents.spaces import to_gym_space
+        from covrl.agents.memory import RobotMemory
+        from covrl.agents.spaces import to_gym_space
 
         settings = session.settings
         width, height = int(settings.get("width", 9)), int(settings.get("height", 9))
@@ -226,7 +226,7 @@ class PolicyAgent(Agent):
         self._starts = np.ones(num_envs, dtype=bool)
         self.memory = None
         if self._agent_side:
-            from agents.memory import RobotMemory
+            from covrl.agents.memory import RobotMemory
 
             width, height = int(settings.get("width", 9)), int(settings.get("height", 9))
             self.memory = RobotMemory(num_envs, width, height, str(settings.get("initial_coverage", "start")))

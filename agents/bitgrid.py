@@ -9,7 +9,7 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import Iterator
 
-from rules.grid import MOVES
+from covrl.rules.grid import MOVES
 
 
 class BitGrid:

@@ -10,12 +10,18 @@ arguments), the hyperparameters and the step counts. SB3 ignores that entry when
 
 Writes are atomic: the zip is written to a temporary file beside the target, then renamed
 over it with ``os.replace``, so a crash never leaves a half-written checkpoint.
+
+Checkpoints written before covrl's modules moved under the ``covrl`` name (a model whose
+``policy_kwargs`` name ``trainer.networks.FrontierDistance``) still load: :func:`renamed_objects`
+reads such entries with the new module names.
 """
 
 from __future__ import annotations
 
+import base64
 import io
 import json
+import pickle
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -23,9 +29,11 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from rules.files import write_atomic
+from covrl.rules.files import write_atomic
 
 SETTINGS_ENTRY = "covrl_settings.json"
+#: the modules that older checkpoints name without the ``covrl.`` prefix.
+MOVED_PACKAGES = ("rules", "protocol", "sim_server", "agents", "evaluation", "trainer", "benchmarks")
 
 
 def algorithm_class(algo: str) -> type:
@@ -97,8 +105,45 @@ def load_policy(path: str | Path, env: Any = None, device: str = "auto") -> tupl
         the environment the model was trained on, ``settings["algo"]`` the algorithm name.
     """
     settings = read_settings(path)
-    model = algorithm_class(settings["algo"]).load(path, env=env, device=device)
+    model = algorithm_class(settings["algo"]).load(path, env=env, device=device, custom_objects=renamed_objects(path))
     return model, settings
+
+
+class _RenamingUnpickler(pickle.Unpickler):
+    """Reads ``trainer.networks.X`` as ``covrl.trainer.networks.X``; ``renamed`` says whether it had to."""
+
+    renamed = False
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module.partition(".")[0] in MOVED_PACKAGES:
+            module, self.renamed = f"covrl.{module}", True
+        return super().find_class(module, name)
+
+
+def renamed_objects(path: str | Path) -> dict[str, Any]:
+    """
+    The entries of an SB3 zip that name covrl's modules by their old top-level names, read anew.
+
+    Pass the result as ``custom_objects`` to SB3's ``load`` (SB3 would otherwise skip them with a
+    warning, and a ``policy_kwargs`` without its features extractor no longer fits the weights).
+
+    :param path: an SB3 zip.
+    :return: ``{entry: object}``, empty for a checkpoint that names covrl's modules as ``covrl.*``.
+    """
+    with zipfile.ZipFile(path) as archive:
+        data = json.loads(archive.read("data"))
+    renamed = {}
+    for key, value in data.items():
+        if not (isinstance(value, dict) and ":serialized:" in value):
+            continue
+        unpickler = _RenamingUnpickler(io.BytesIO(base64.b64decode(value[":serialized:"])))
+        try:
+            loaded = unpickler.load()
+        except Exception:  # noqa: BLE001 - SB3's own load reports the entries it cannot read
+            continue
+        if unpickler.renamed:
+            renamed[key] = loaded
+    return renamed
 
 
 def run_dir_of(checkpoint: str | Path) -> Path:

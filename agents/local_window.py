@@ -19,7 +19,7 @@ as the classical planners assume) and has two parts, both centred on the robot's
 Every value is a multiple of :data:`QUANTUM` (1/16) in ``[-1, 1]``, so a batch of observations
 can be stored exactly as small integers (``round(obs / QUANTUM)``).
 
-This module needs only NumPy: the memory (:class:`agents.memory.RobotMemory`) calls it.
+This module needs only NumPy: the memory (:class:`covrl.agents.memory.RobotMemory`) calls it.
 """
 
 from __future__ import annotations

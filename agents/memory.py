@@ -5,10 +5,10 @@ observation is the position, the eight rays and the covered count). Everything t
 *remembers* — the cells it has covered and the obstacles its rays have met — follows from that
 sequence of observations and the protocol's rules, so an agent keeps it itself:
 :class:`RobotMemory` is the batched memory (pure NumPy). It reads paper observations and builds
-the ``egocentric`` planes (:func:`rules.observation.egocentric_observation`, the same code as in
+the ``egocentric`` planes (:func:`covrl.rules.observation.egocentric_observation`, the same code as in
 covrl's simulator; ``tests/test_memory.py`` checks them identical step by step), the ``local``
-window (:mod:`agents.local_window`) and the action mask. Its wrappers for gymnasium and SB3 are
-:class:`trainer.memory.RobotMemoryEnv` and :class:`trainer.vec_env.RobotMemoryVecEnv`.
+window (:mod:`covrl.agents.local_window`) and the action mask. Its wrappers for gymnasium and SB3 are
+:class:`covrl.trainer.memory.RobotMemoryEnv` and :class:`covrl.trainer.vec_env.RobotMemoryVecEnv`.
 
 The rules (PROTOCOL.md section 7) that make the memory exact:
 
@@ -31,12 +31,12 @@ from typing import Sequence
 import gymnasium as gym
 import numpy as np
 
-from agents.local_window import LOCAL_SIZE, local_window
-from rules.grid import MOVES
-from rules.observation import PAPER_SIZE, egocentric_observation, egocentric_size, read_paper
-from rules.rays import RAY_DIRECTIONS, RAY_OF_MOVE
+from covrl.agents.local_window import LOCAL_SIZE, local_window
+from covrl.rules.grid import MOVES
+from covrl.rules.observation import PAPER_SIZE, egocentric_observation, egocentric_size, read_paper
+from covrl.rules.rays import RAY_DIRECTIONS, RAY_OF_MOVE
 
-#: Observation presets this module computes from the paper's observation (``local``: :mod:`agents.local_window`).
+#: Observation presets this module computes from the paper's observation (``local``: :mod:`covrl.agents.local_window`).
 AGENT_SIDE_OBSERVATIONS = ("egocentric", "local")
 
 _MOVES = np.array(MOVES, dtype=np.int32)  # (4, 2) dx, dy per action
@@ -55,7 +55,7 @@ class RobotMemory:
 
     Grids are indexed ``[env, y, x]``; ``covered_grid`` and ``seen_obstacles`` are views of
     grids padded by one cell (the border is "off the grid": never covered, never free), the
-    attributes :func:`rules.observation.egocentric_observation` reads, as from a simulator's world.
+    attributes :func:`covrl.rules.observation.egocentric_observation` reads, as from a simulator's world.
 
     :param num_envs: robots (environments) remembered.
     :param width: grid width in cells.

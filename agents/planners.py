@@ -1,6 +1,6 @@
 """Classical online coverage planners: nearest frontier, and a rollout planner built on it.
 
-Both plan on the robot's own map (:class:`~agents.robot_map.RobotMap`), optimistically:
+Both plan on the robot's own map (:class:`~covrl.agents.robot_map.RobotMap`), optimistically:
 cells it has not sensed are assumed free. Only the first move of a plan is executed, and it
 always goes to a cell the rays have read as free (or off the grid, which stays put), so a
 planner never collides; the map is updated after every step and the plan is made again.
@@ -23,8 +23,8 @@ from __future__ import annotations
 
 from typing import Iterator, Sequence
 
-from agents.bitgrid import BitGrid
-from agents.robot_map import RobotMap
+from covrl.agents.bitgrid import BitGrid
+from covrl.agents.robot_map import RobotMap
 
 
 def cell_preferences(grid: BitGrid) -> list[tuple[int, ...]]:

@@ -12,8 +12,8 @@ from typing import Sequence
 
 import numpy as np
 
-from agents.bitgrid import BitGrid
-from rules.rays import RAY_DIRECTIONS
+from covrl.agents.bitgrid import BitGrid
+from covrl.rules.rays import RAY_DIRECTIONS
 
 
 class RobotMap:
@@ -47,7 +47,7 @@ class RobotMap:
         """The map of a robot at ``position`` that remembers ``covered`` cells and seen ``obstacles``.
 
         This is all an ``egocentric`` observation holds (see
-        :func:`rules.observation.egocentric_memory`); the planners need nothing more, since
+        :func:`covrl.rules.observation.egocentric_memory`); the planners need nothing more, since
         they treat every cell not known to hold an obstacle as free.
 
         :param grid: the grid geometry.

@@ -3,17 +3,17 @@
 For each environment count, three things are timed in interleaved loops (so that a burst of
 load on the machine hits all three alike):
 
-- ``echo``: a raw Zenoh query to :mod:`benchmarks.echo` in another process, whose payload is
+- ``echo``: a raw Zenoh query to :mod:`covrl.benchmarks.echo` in another process, whose payload is
   the bytes of a real step reply of that many environments, echoed back unchanged: the floor
   of any request/reply over Zenoh from Python with that much data;
-- ``remote``: ``RemoteSession.step`` on a real ``python -m sim_server serve`` process through
-  :class:`~protocol.client.SimClient` (encode, query, decode, simulate, encode, reply, decode);
+- ``remote``: ``RemoteSession.step`` on a real ``python -m covrl.sim_server serve`` process through
+  :class:`~covrl.protocol.client.SimClient` (encode, query, decode, simulate, encode, reply, decode);
 - ``in_process``: ``CoverageWorld.step`` on the same settings, no transport;
 
 and, beside them, the floors and what fewer wake-ups would buy (issue 15):
 
 - ``socket``: a raw TCP socket ping-pong of the same bytes with another Python process
-  (:mod:`benchmarks.socket_floor`): the floor of any two-process request/reply here;
+  (:mod:`covrl.benchmarks.socket_floor`): the floor of any two-process request/reply here;
 - ``echo_low_latency``: the echo with Zenoh's low-latency transport and QoS off on both sides;
 - ``remote_spin``: ``RemoteSession.step`` through a client that polls for its reply for
   :data:`SPIN` seconds before blocking.
@@ -28,13 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.core import ENV_COUNTS, make_world, random_actions
-from benchmarks.echo import EchoClient, EchoProcess
-from benchmarks.socket_floor import SocketEchoClient, SocketEchoProcess
-from benchmarks.timing import LoopStats, calibrate, summarise, time_calls
-from protocol.client import SimClient
-from protocol.codec import encode
-from protocol.local import LocalSimulator
+from covrl.benchmarks.core import ENV_COUNTS, make_world, random_actions
+from covrl.benchmarks.echo import EchoClient, EchoProcess
+from covrl.benchmarks.socket_floor import SocketEchoClient, SocketEchoProcess
+from covrl.benchmarks.timing import LoopStats, calibrate, summarise, time_calls
+from covrl.protocol.client import SimClient
+from covrl.protocol.codec import encode
+from covrl.protocol.local import LocalSimulator
 
 OBSTACLES = 5
 KINDS = ("echo", "remote", "in_process", "socket", "echo_low_latency", "remote_spin")
@@ -54,7 +54,7 @@ def bench_env_count(num_envs: int, peers: dict[str, Any], seconds: float, repeat
     :param peers: ``{"client", "spin_client", "echo", "echo_low_latency", "socket"}``: a
         :class:`SimClient`, one with ``spin`` set, two :class:`EchoClient` and a :class:`SocketEchoClient`
     :return: ``{"num_envs", "payload_bytes", <each kind>, "ratios", "floors"}``, each kind a
-        :func:`~benchmarks.timing.summarise` dict; ``ratios`` holds ``remote_p50_over_echo_p50``
+        :func:`~covrl.benchmarks.timing.summarise` dict; ``ratios`` holds ``remote_p50_over_echo_p50``
         and ``remote_over_in_process_steps`` (steps/s); ``floors`` the p50 ratios of the new rows
     """
     actions = random_actions(num_envs, 4096)

@@ -21,15 +21,15 @@ SUITES = ("sim", "channel", "train", "gym", "update")
 def _suite_runner(name: str) -> Callable[[bool], list[dict[str, Any]]]:
     """The ``run(quick)`` function of suite ``name`` (imported late: torch loads slowly)."""
     if name == "sim":
-        from benchmarks.core import run
+        from covrl.benchmarks.core import run
     elif name == "channel":
-        from benchmarks.channel import run
+        from covrl.benchmarks.channel import run
     elif name == "gym":
-        from benchmarks.gym_api import run
+        from covrl.benchmarks.gym_api import run
     elif name == "update":
-        from benchmarks.update import run
+        from covrl.benchmarks.update import run
     else:
-        from benchmarks.training import run
+        from covrl.benchmarks.training import run
     return run
 
 
@@ -70,8 +70,8 @@ def run_bench(suites: tuple[str, ...], quick: bool, command: str) -> dict[str, A
     :param command: the command line, for the report
     :return: ``{"command", "started", "seconds", "quick", "machine", "load_after", "suites", "targets"}``
     """
-    from benchmarks.machine import describe_machine, load_average
-    from benchmarks.targets import evaluate
+    from covrl.benchmarks.machine import describe_machine, load_average
+    from covrl.benchmarks.targets import evaluate
 
     results: dict[str, Any] = {
         "command": command,
@@ -95,7 +95,7 @@ def run_bench_command(args: argparse.Namespace) -> int:
 
     :return: 0
     """
-    from benchmarks.report import render
+    from covrl.benchmarks.report import render
 
     suites = SUITES if args.suite == "all" else (args.suite,)
     results = run_bench(suites, args.quick, command_line(args))

@@ -1,4 +1,4 @@
-"""Suite ``sim``: the simulator core (:class:`~sim_server.world.CoverageWorld`), no transport.
+"""Suite ``sim``: the simulator core (:class:`~covrl.sim_server.world.CoverageWorld`), no transport.
 
 Random actions with the paper's observation, so episodes end often (collisions with obstacles,
 truncation at the episode cap) and autoresets are part of the cost, as in training: on the paper's
@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.timing import calibrate, repeat_loops, summarise
-from sim_server.settings import WorldSettings
-from sim_server.world import CoverageWorld
+from covrl.benchmarks.timing import calibrate, repeat_loops, summarise
+from covrl.sim_server.settings import WorldSettings
+from covrl.sim_server.world import CoverageWorld
 
 ENV_COUNTS = (1, 16, 64, 256)
 OBSTACLE_COUNTS = (0, 5)
@@ -44,7 +44,7 @@ def bench_world(num_envs: int, obstacles: int, seconds: float, repeats: int, siz
     :param size: grid side in cells
     :param seconds: target duration of one timed loop
     :param repeats: timed loops (the figures are medians over them)
-    :return: the :func:`~benchmarks.timing.summarise` figures plus ``num_envs``, ``obstacles`` and ``size``
+    :return: the :func:`~covrl.benchmarks.timing.summarise` figures plus ``num_envs``, ``obstacles`` and ``size``
     """
     world = make_world(num_envs, obstacles, size=size)
     actions = random_actions(num_envs, 4096)

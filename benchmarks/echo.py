@@ -1,14 +1,14 @@
 """The channel's floor: a process whose queryable answers every query with the query's bytes.
 
-``python -m benchmarks.echo --listen tcp/127.0.0.1:PORT --id NAME`` declares a queryable on the
+``python -m covrl.benchmarks.echo --listen tcp/127.0.0.1:PORT --id NAME`` declares a queryable on the
 simulator's own key expression ``covrl/sim/{NAME}/rpc/*`` and replies to each query with its
 payload, unchanged: the same Zenoh path as a real step (one query, one reply, same key shape,
 another process) with no decoding, no simulation and no encoding. It follows the simulator's
 startup contract, printing ``covrl-sim <id> ready on <endpoint>`` once serving, so that
-:class:`~protocol.local.LocalSimulator` can start and stop it; it stops on SIGINT/SIGTERM.
+:class:`~covrl.protocol.local.LocalSimulator` can start and stop it; it stops on SIGINT/SIGTERM.
 
 :class:`EchoClient` is the matching client: one declared querier, as
-:class:`~protocol.client.SimClient` uses for its requests.
+:class:`~covrl.protocol.client.SimClient` uses for its requests.
 """
 
 from __future__ import annotations
@@ -19,10 +19,10 @@ import time
 
 import zenoh
 
-from protocol.keys import rpc_key, rpc_queryable, validate_id
-from protocol.local import LocalSimulator
-from protocol.transport import open_zenoh
-from sim_server.cli import StopSignal
+from covrl.protocol.keys import rpc_key, rpc_queryable, validate_id
+from covrl.protocol.local import LocalSimulator
+from covrl.protocol.transport import open_zenoh
+from covrl.sim_server.cli import StopSignal
 
 # How long EchoClient waits for the echo's queryable to be reachable.
 CONNECT_TIMEOUT = 10.0
@@ -49,7 +49,7 @@ def serve(listen: str, echo_id: str, low_latency: bool = False) -> int:
 
 
 class EchoProcess(LocalSimulator):
-    """A ``python -m benchmarks.echo`` child process on a free loopback port (a context manager).
+    """A ``python -m covrl.benchmarks.echo`` child process on a free loopback port (a context manager).
 
     :param echo_id: the id in its key expression (default: ``echo-`` + random hex)
     :param low_latency: open Zenoh with its low-latency transport (clients must too)
@@ -57,7 +57,7 @@ class EchoProcess(LocalSimulator):
 
     def __init__(self, echo_id: str | None = None, low_latency: bool = False) -> None:
         super().__init__(sim_id=echo_id)
-        self.command = [sys.executable, "-m", "benchmarks.echo", "--listen", self.endpoint, "--id", self.sim_id]
+        self.command = [sys.executable, "-m", "covrl.benchmarks.echo", "--listen", self.endpoint, "--id", self.sim_id]
         if low_latency:
             self.command.append("--low-latency")
 
@@ -105,8 +105,8 @@ class EchoClient:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m benchmarks.echo --listen EP --id NAME``."""
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.echo", description=__doc__.splitlines()[0])
+    """``python -m covrl.benchmarks.echo --listen EP --id NAME``."""
+    parser = argparse.ArgumentParser(prog="python -m covrl.benchmarks.echo", description=__doc__.splitlines()[0])
     parser.add_argument("--listen", required=True, metavar="EP", help="endpoint to listen on, e.g. tcp/127.0.0.1:7448")
     parser.add_argument("--id", required=True, type=lambda s: validate_id(s, "echo id"), help="id in the key expression")
     parser.add_argument("--low-latency", action="store_true", help="Zenoh's low-latency transport, QoS off")

@@ -5,9 +5,9 @@ obstacles, autoresets included):
 
 - ``RemoteVecEnv``: SB3's batched ``VecEnv`` (one request per step);
 - ``make_vec``: ``gymnasium.make_vec("covrl/Coverage-v0", num_envs=16)``, the batched
-  :class:`~trainer.gym_vector.CoverageVectorEnv` (one request per step);
+  :class:`~covrl.trainer.gym_vector.CoverageVectorEnv` (one request per step);
 - ``SyncVectorEnv``: ``gymnasium.vector.SyncVectorEnv`` over 16 single
-  :class:`~trainer.remote_env.RemoteCoverageEnv` (16 requests per step, plus resets).
+  :class:`~covrl.trainer.remote_env.RemoteCoverageEnv` (16 requests per step, plus resets).
 
 The loops alternate, and each figure is the median over the repeats.
 """
@@ -21,13 +21,13 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 
-import trainer  # noqa: F401  (registers covrl/Coverage-v0)
-from benchmarks.timing import median
-from protocol.client import SimClient
-from protocol.local import LocalSimulator
-from trainer.registration import ENV_ID
-from trainer.remote_env import RemoteCoverageEnv
-from trainer.vec_env import RemoteVecEnv
+import covrl.trainer  # noqa: F401  (registers covrl/Coverage-v0)
+from covrl.benchmarks.timing import median
+from covrl.protocol.client import SimClient
+from covrl.protocol.local import LocalSimulator
+from covrl.trainer.registration import ENV_ID
+from covrl.trainer.remote_env import RemoteCoverageEnv
+from covrl.trainer.vec_env import RemoteVecEnv
 
 NUM_ENVS = 16
 OBSTACLES = 5

@@ -92,7 +92,7 @@ def _channel(rows: list[dict[str, Any]]) -> list[str]:
         "",
         "One step request per call, 5 obstacles, random actions. *echo*: a raw Zenoh query whose "
         "payload is a step reply's size, answered with the same bytes by a separate process (the "
-        "floor). *remote*: `RemoteSession.step` on a `python -m sim_server serve` process. "
+        "floor). *remote*: `RemoteSession.step` on a `python -m covrl.sim_server serve` process. "
         f"*in-process*: `CoverageWorld.step`. The three loops are interleaved; medians over {rows[0]['echo']['repeats']} loops.",
         "",
         *_table(header, body),
@@ -195,7 +195,7 @@ def _update(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def render(results: dict[str, Any]) -> str:
-    """The Markdown report of ``results`` (as built by :func:`benchmarks.cli.run_bench`).
+    """The Markdown report of ``results`` (as built by :func:`covrl.benchmarks.cli.run_bench`).
 
     :return: the whole document, ending with a newline
     """

@@ -1,6 +1,6 @@
 """The floor of any two-process request/reply: a raw TCP socket ping-pong, no Zenoh.
 
-``python -m benchmarks.socket_floor --port PORT --id NAME`` accepts one connection on
+``python -m covrl.benchmarks.socket_floor --port PORT --id NAME`` accepts one connection on
 ``127.0.0.1:PORT`` and sends every length-prefixed message back unchanged. It follows the
 simulator's startup contract (it prints ``covrl-sim <id> ready on tcp/127.0.0.1:PORT`` once
 listening), so :class:`SocketEchoProcess` starts and stops it like a local simulator.
@@ -14,8 +14,8 @@ import socket
 import struct
 import sys
 
-from protocol.keys import validate_id
-from protocol.local import LocalSimulator
+from covrl.protocol.keys import validate_id
+from covrl.protocol.local import LocalSimulator
 
 _LENGTH = struct.Struct("!I")
 
@@ -57,11 +57,11 @@ def serve(port: int, echo_id: str) -> int:
 
 
 class SocketEchoProcess(LocalSimulator):
-    """A ``python -m benchmarks.socket_floor`` child process on a free loopback port (a context manager)."""
+    """A ``python -m covrl.benchmarks.socket_floor`` child process on a free loopback port (a context manager)."""
 
     def __init__(self) -> None:
         super().__init__(sim_id=None)
-        self.command = [sys.executable, "-m", "benchmarks.socket_floor", "--port", str(self.port), "--id", self.sim_id]
+        self.command = [sys.executable, "-m", "covrl.benchmarks.socket_floor", "--port", str(self.port), "--id", self.sim_id]
 
 
 class SocketEchoClient:
@@ -91,8 +91,8 @@ class SocketEchoClient:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m benchmarks.socket_floor --port PORT --id NAME``."""
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.socket_floor", description=__doc__.splitlines()[0])
+    """``python -m covrl.benchmarks.socket_floor --port PORT --id NAME``."""
+    parser = argparse.ArgumentParser(prog="python -m covrl.benchmarks.socket_floor", description=__doc__.splitlines()[0])
     parser.add_argument("--port", required=True, type=int, help="loopback port to listen on")
     parser.add_argument("--id", required=True, type=lambda s: validate_id(s, "echo id"), help="name in the ready line")
     args = parser.parse_args(argv)

@@ -1,19 +1,19 @@
 """Suite ``train``: SB3 PPO frames per second, remote simulator versus in-process world.
 
-Both sides use the same :class:`~trainer.vec_env.RemoteVecEnv` class: once with a
-:class:`~protocol.client.SimClient` to a ``python -m sim_server serve`` process, once with
-:class:`~sim_server.in_process.InProcessClient` (the same :class:`CoverageWorld` code in this
+Both sides use the same :class:`~covrl.trainer.vec_env.RemoteVecEnv` class: once with a
+:class:`~covrl.protocol.client.SimClient` to a ``python -m covrl.sim_server serve`` process, once with
+:class:`~covrl.sim_server.in_process.InProcessClient` (the same :class:`CoverageWorld` code in this
 process). Two settings are measured:
 
-- ``paper``: the paper's PPO hyperparameters (:data:`trainer.hyperparams.PAPER_HYPERPARAMS`:
+- ``paper``: the paper's PPO hyperparameters (:data:`covrl.trainer.hyperparams.PAPER_HYPERPARAMS`:
   ``n_steps`` 2048, ``batch_size`` 64, 10 epochs, ...) on one environment;
 - ``throughput``: 16 environments, ``n_steps`` 256 (4096 steps per rollout) and
   ``batch_size`` 1024, the other hyperparameters the paper's.
 
 Three ways are timed, in alternation: ``remote`` (SB3's synchronous loop through Zenoh, the
-old way), ``overlap`` (through Zenoh with the overlapped collector of :mod:`trainer.overlap`:
+old way), ``overlap`` (through Zenoh with the overlapped collector of :mod:`covrl.trainer.overlap`:
 the environments in :data:`OVERLAP_GROUPS` groups, one
-:class:`~trainer.eager_vec_env.EagerRemoteVecEnv` (one session) each, so that the simulator
+:class:`~covrl.trainer.eager_vec_env.EagerRemoteVecEnv` (one session) each, so that the simulator
 steps one group while the policy acts for the other; with one environment only the
 bookkeeping overlaps) and ``in_process``.
 
@@ -32,16 +32,16 @@ from typing import Any
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from agents.checkpoints import algorithm_class
-from benchmarks.timing import median
-from protocol.client import SimClient
-from protocol.local import LocalSimulator
-from sim_server.in_process import InProcessClient
-from trainer.eager_vec_env import EagerRemoteVecEnv
-from trainer.grouped_vec_env import split_groups
-from trainer.hyperparams import default_hyperparams
-from trainer.overlap import overlapped_class
-from trainer.vec_env import RemoteVecEnv
+from covrl.agents.checkpoints import algorithm_class
+from covrl.benchmarks.timing import median
+from covrl.protocol.client import SimClient
+from covrl.protocol.local import LocalSimulator
+from covrl.sim_server.in_process import InProcessClient
+from covrl.trainer.eager_vec_env import EagerRemoteVecEnv
+from covrl.trainer.grouped_vec_env import split_groups
+from covrl.trainer.hyperparams import default_hyperparams
+from covrl.trainer.overlap import overlapped_class
+from covrl.trainer.vec_env import RemoteVecEnv
 
 OBSTACLES = 5
 # name -> (environments, overrides of the paper's PPO hyperparameters)

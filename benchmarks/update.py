@@ -7,7 +7,7 @@ steps, in this process) and times ``PPO.train()`` on it, per minibatch, with:
 
 - ``for-loop``: SB3's default ``torch.optim.Adam`` (one small kernel per operation per tensor);
 - ``foreach``: Adam's multi-tensor implementation;
-- ``fused``: Adam's fused kernel (covrl's default, :func:`trainer.hyperparams.model_kwargs`).
+- ``fused``: Adam's fused kernel (covrl's default, :func:`covrl.trainer.hyperparams.model_kwargs`).
 
 The three give the same parameters within float rounding (``tests/test_fused_adam.py``).
 Each variant is timed on the same buffer from the same initial parameters, in alternation.
@@ -22,11 +22,11 @@ from typing import Any
 
 import torch
 
-from agents.checkpoints import algorithm_class
-from benchmarks.timing import median
-from sim_server.in_process import InProcessClient
-from trainer.hyperparams import model_kwargs, resolve_hyperparams
-from trainer.vec_env import RemoteVecEnv
+from covrl.agents.checkpoints import algorithm_class
+from covrl.benchmarks.timing import median
+from covrl.sim_server.in_process import InProcessClient
+from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
+from covrl.trainer.vec_env import RemoteVecEnv
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "for-loop": {"fused": False, "foreach": False},

@@ -15,11 +15,11 @@ from covrl import __version__
 
 # Packages whose cli.register() adds subcommands, in the order of ``covrl --help``.
 _COMMAND_MODULES = (
-    "sim_server.cli",
-    "protocol.cli",
-    "trainer.cli",
-    "evaluation.cli",
-    "benchmarks.cli",
+    "covrl.sim_server.cli",
+    "covrl.protocol.cli",
+    "covrl.trainer.cli",
+    "covrl.evaluation.cli",
+    "covrl.benchmarks.cli",
 )
 
 
@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _protocol_version() -> str:
-    from protocol.version import PROTOCOL_VERSION
+    from covrl.protocol.version import PROTOCOL_VERSION
 
     return PROTOCOL_VERSION
 

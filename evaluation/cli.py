@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import argparse
 
-from evaluation.evaluate_cmd import add_eval_parser
-from evaluation.plot import add_plot_parser
-from evaluation.render import add_render_parser
-from evaluation.results import add_results_parser
-from evaluation.watch import add_watch_parser
+from covrl.evaluation.evaluate_cmd import add_eval_parser
+from covrl.evaluation.plot import add_plot_parser
+from covrl.evaluation.render import add_render_parser
+from covrl.evaluation.results import add_results_parser
+from covrl.evaluation.watch import add_watch_parser
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

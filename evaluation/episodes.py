@@ -20,7 +20,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
-from rules.files import read_json_lines, write_atomic
+from covrl.rules.files import read_json_lines, write_atomic
 
 
 @dataclass

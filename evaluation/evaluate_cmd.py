@@ -2,7 +2,7 @@
 
 Every agent plays one episode per scenario through a simulator (a local simulator process
 unless ``--connect`` names one), and the results are printed as a table in the paper's columns
-(see :mod:`evaluation.metrics` for the definitions), optionally with one CSV row and one
+(see :mod:`covrl.evaluation.metrics` for the definitions), optionally with one CSV row and one
 trajectory line per episode. Agents ask only for what the simulator offers in its ``hello``
 (the ``paper`` observation will do for every built-in agent and shipped model), and an agent
 that cannot play on this simulator (a preset it lacks, spaces that do not fit the policy) gets
@@ -18,13 +18,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from agents.batch import AGENTS, Agent, PolicyAgent, make_agent
-from evaluation.episodes import write_trajectories
-from evaluation.metrics import episode_metrics, summarize
-from evaluation.report import format_table, write_csv
-from evaluation.runner import Evaluation, SessionLike, evaluate
-from rules.episode import episode_cap
-from rules.scenarios import Scenario, read_scenarios
+from covrl.agents.batch import AGENTS, Agent, PolicyAgent, make_agent
+from covrl.evaluation.episodes import write_trajectories
+from covrl.evaluation.metrics import episode_metrics, summarize
+from covrl.evaluation.report import format_table, write_csv
+from covrl.evaluation.runner import Evaluation, SessionLike, evaluate
+from covrl.rules.episode import episode_cap
+from covrl.rules.scenarios import Scenario, read_scenarios
 
 
 class _AppendAgent(argparse.Action):
@@ -70,7 +70,7 @@ def run_eval(args: argparse.Namespace) -> int:
         ``covrl train``), 1 when the simulator fails or an agent could not be evaluated (the
         other rows are printed).
     """
-    from protocol.errors import ProtocolError, SimulatorUnreachable
+    from covrl.protocol.errors import ProtocolError, SimulatorUnreachable
 
     if args.list_agents:
         print("\n".join(AGENTS))
@@ -133,14 +133,14 @@ def load_model_agent(
 ) -> PolicyAgent:
     """A trained policy from a ``covrl train`` checkpoint, with the environment settings it carries.
 
-    :param seed: seed of the sampled actions (see :class:`~agents.batch.PolicyAgent`).
+    :param seed: seed of the sampled actions (see :class:`~covrl.agents.batch.PolicyAgent`).
 
     :raises ValueError: when there is no checkpoint at ``path``.
     """
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"no checkpoint at {path}; train one with: covrl train --out runs/NAME")
-    from agents.checkpoints import load_policy
+    from covrl.agents.checkpoints import load_policy
 
     model, settings = load_policy(path, device="cpu")
     return PolicyAgent(model, settings.get("env", {}), name=name or str(path), deterministic=deterministic, seed=seed)
@@ -201,12 +201,12 @@ def run_agent_rows(
     :return: one :class:`Evaluation` or :class:`AgentFailure` per agent, in order.
     :raises ProtocolError: when the simulator is unreachable or lost.
     """
-    from protocol.client import SimClient
-    from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
+    from covrl.protocol.client import SimClient
+    from covrl.protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
 
     with ExitStack() as stack:
         if not connect:
-            from protocol.local import LocalSimulator
+            from covrl.protocol.local import LocalSimulator
 
             local = stack.enter_context(LocalSimulator(extra_args=["--max-envs", str(max(num_envs, 1))]))
             connect, sim_id = [local.endpoint], local.sim_id
@@ -231,9 +231,9 @@ def run_agent_rows(
 
 
 def _opener(client: Any, agent: Agent) -> Callable[[dict[str, Any]], SessionLike]:
-    """``open_session`` for :func:`~evaluation.runner.evaluate`: check the presets against ``hello``,
+    """``open_session`` for :func:`~covrl.evaluation.runner.evaluate`: check the presets against ``hello``,
     create the session, and let the agent refuse it (closing it then)."""
-    from protocol.presets import check_presets
+    from covrl.protocol.presets import check_presets
 
     def open_session(settings: dict[str, Any]) -> SessionLike:
         check_presets(client, settings)

@@ -16,7 +16,7 @@ Definitions (the paper names its columns but does not define them; these are our
   a truncation counts the cap).
 - **best episode**: the fewest steps among successful episodes.
 - **lower bound**: the fewest moves that can cover every coverable cell
-  (:func:`rules.bounds.lower_bound`, which says how it is reckoned).
+  (:func:`covrl.rules.bounds.lower_bound`, which says how it is reckoned).
 - **steps / lower bound**: per successful episode, its steps divided by its bound; the mean.
 """
 
@@ -27,9 +27,9 @@ from typing import Sequence
 
 import numpy as np
 
-from evaluation.episodes import Episode
-from rules.bounds import lower_bound
-from rules.scenarios import Scenario, coverable_mask
+from covrl.evaluation.episodes import Episode
+from covrl.rules.bounds import lower_bound
+from covrl.rules.scenarios import Scenario, coverable_mask
 
 
 def revisits(positions: Sequence[Sequence[int]]) -> tuple[int, int]:

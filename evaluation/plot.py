@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rules.files import write_atomic
+from covrl.rules.files import write_atomic
 
 DEFAULT_TAGS = ("rollout/ep_rew_mean", "rollout/ep_len_mean", "coverage/success_rate")
 
@@ -63,7 +63,7 @@ IMITATION_TAGS = ("success", "length", "agreement")
 def imitation_series(settings: dict) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
     """The per-round statistics of a ``covrl imitate`` checkpoint's settings, as plot series.
 
-    :param settings: the checkpoint's settings (:func:`agents.checkpoints.read_settings`).
+    :param settings: the checkpoint's settings (:func:`covrl.agents.checkpoints.read_settings`).
     :return: ``{statistic: {"run N": (steps, values)}}``, the first run first, each round at the
         environment step count it ended on.
     :raises ValueError: when the checkpoint was not trained by ``covrl imitate``.
@@ -106,7 +106,7 @@ def plot_imitation(checkpoint: str | Path, out: str | Path) -> Path:
 
     :raises ValueError: when ``checkpoint`` is not a covrl checkpoint trained by ``covrl imitate``.
     """
-    from agents.checkpoints import read_settings
+    from covrl.agents.checkpoints import read_settings
 
     series = imitation_series(read_settings(checkpoint))
     return _draw(series, list(IMITATION_TAGS), f"{Path(checkpoint).stem}: DAgger rounds (the policy's own episodes)", out)

@@ -2,7 +2,7 @@
 
 Each frame shows the grid (north up), obstacles, the cells covered so far, the path so far,
 the start (green ring) and the robot (red disc), with a caption line. Coverage is recomputed
-by replaying the episode's actions (:mod:`evaluation.replay`).
+by replaying the episode's actions (:mod:`covrl.evaluation.replay`).
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from evaluation.episodes import Episode, read_trajectories
-from rules.files import write_atomic
-from evaluation.replay import Replay, replay_episode
-from rules.scenarios import Scenario, read_scenarios
+from covrl.evaluation.episodes import Episode, read_trajectories
+from covrl.rules.files import write_atomic
+from covrl.evaluation.replay import Replay, replay_episode
+from covrl.rules.scenarios import Scenario, read_scenarios
 
 if TYPE_CHECKING:
     from PIL import Image

@@ -12,10 +12,10 @@ from typing import Sequence
 
 import numpy as np
 
-from evaluation.episodes import Episode
-from rules.grid import MOVES
-from rules.reward import REWARDS
-from rules.scenarios import Scenario, coverable_mask
+from covrl.evaluation.episodes import Episode
+from covrl.rules.grid import MOVES
+from covrl.rules.reward import REWARDS
+from covrl.rules.scenarios import Scenario, coverable_mask
 
 
 @dataclass
@@ -49,7 +49,7 @@ class Replay:
         return len(self.rewards)
 
     def episode(self, scenario: int, actions: Sequence[int], agent: str = "") -> Episode:
-        """The replay as an :class:`~evaluation.episodes.Episode` of ``scenario`` (its index) with ``actions``."""
+        """The replay as an :class:`~covrl.evaluation.episodes.Episode` of ``scenario`` (its index) with ``actions``."""
         return Episode(
             scenario=scenario,
             positions=list(self.positions),

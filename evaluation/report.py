@@ -7,9 +7,9 @@ import io
 import os
 from typing import Sequence
 
-from evaluation.episodes import Episode
-from rules.files import write_atomic
-from evaluation.metrics import EpisodeMetrics, Summary
+from covrl.evaluation.episodes import Episode
+from covrl.rules.files import write_atomic
+from covrl.evaluation.metrics import EpisodeMetrics, Summary
 
 # (header, formatter) of each table column; the first five are the paper's (Tables 4, 6, 7).
 TABLE_COLUMNS = (

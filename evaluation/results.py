@@ -17,13 +17,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from agents.batch import make_agent
-from evaluation.evaluate_cmd import load_model_agent, run_agents
-from evaluation.metrics import Summary, episode_metrics, summarize
-from evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
-from evaluation.report import format_markdown
-from rules.files import write_atomic
-from rules.scenarios import read_scenarios
+from covrl.agents.batch import make_agent
+from covrl.evaluation.evaluate_cmd import load_model_agent, run_agents
+from covrl.evaluation.metrics import Summary, episode_metrics, summarize
+from covrl.evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
+from covrl.evaluation.report import format_markdown
+from covrl.rules.files import write_atomic
+from covrl.rules.scenarios import read_scenarios
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class ModelInfo:
     @classmethod
     def read(cls, path: Path) -> "ModelInfo":
         """The model at ``path``, from the settings its checkpoint carries."""
-        from agents.checkpoints import read_settings  # SB3 and torch: not for every covrl command's start
+        from covrl.agents.checkpoints import read_settings  # SB3 and torch: not for every covrl command's start
 
         settings = read_settings(path)
         env = settings.get("env", {})
@@ -64,12 +64,12 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
     """Evaluate everything and write ``out`` (Markdown) and the episode GIFs under ``figures``.
 
     The document has two parts: the paper's Tables 3 to 7, each row beside covrl's model of the
-    same algorithm, setting and step count (:mod:`evaluation.paper`), with training curves beside
+    same algorithm, setting and step count (:mod:`covrl.evaluation.paper`), with training curves beside
     the training tables; then every model and the classical planners on each scenario set.
 
     :return: the path written.
     """
-    from evaluation.render import render_episode
+    from covrl.evaluation.render import render_episode
 
     models = [ModelInfo.read(path) for path in sorted(models_dir.glob("*.zip"))]
     started = time.time()

@@ -17,15 +17,15 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from agents.batch import Agent
-from evaluation.episodes import Episode
-from protocol.errors import ProtocolError
-from rules.episode import episode_cap
-from rules.scenarios import Scenario
+from covrl.agents.batch import Agent
+from covrl.evaluation.episodes import Episode
+from covrl.protocol.errors import ProtocolError
+from covrl.rules.episode import episode_cap
+from covrl.rules.scenarios import Scenario
 
 
 class SessionLike(Protocol):
-    """What the loop needs from a session: :class:`protocol.client.RemoteSession` or :class:`~sim_server.in_process.InProcessSession`."""
+    """What the loop needs from a session: :class:`covrl.protocol.client.RemoteSession` or :class:`~covrl.sim_server.in_process.InProcessSession`."""
 
     num_envs: int
     settings: dict[str, Any]
@@ -46,7 +46,7 @@ def session_settings(agent: Agent, scenarios: Sequence[Scenario], num_envs: int 
     :param agent: the agent (adds the observation and reward presets it needs).
     :param scenarios: the layouts, one episode each.
     :param num_envs: environments stepped together (at most one per scenario).
-    :param max_steps: episode cap (default: the grid's :func:`~rules.episode.episode_cap`, 500 on 9 x 9).
+    :param max_steps: episode cap (default: the grid's :func:`~covrl.rules.episode.episode_cap`, 500 on 9 x 9).
     """
     width, height = scenarios[0].width, scenarios[0].height
     return {
@@ -93,7 +93,7 @@ def evaluate(
     :param agent: the agent.
     :param scenarios: the layouts (all of one grid size).
     :param num_envs: the most environments stepped together.
-    :param max_steps: episode cap (default: the grid's :func:`~rules.episode.episode_cap`).
+    :param max_steps: episode cap (default: the grid's :func:`~covrl.rules.episode.episode_cap`).
     :param progress: called with the number of episodes finished, after each step that ends one.
     :return: the episodes (one per scenario, in scenario order) and the session's settings.
     """

@@ -87,7 +87,7 @@ def watch(
     :param out: where to draw.
     :return: 0, or 1 on a timeout.
     """
-    from protocol.codec import decode
+    from covrl.protocol.codec import decode
 
     pending: queue.Queue[bytes] = queue.Queue()
     subscriber = zsession.declare_subscriber(key, lambda sample: pending.put(sample.payload.to_bytes()))
@@ -143,9 +143,9 @@ def add_watch_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
 
 def run_watch(args: argparse.Namespace) -> int:
     """``covrl watch``: 0 when done or interrupted, 1 on a timeout, 2 on bad arguments or no simulator."""
-    from protocol.client import DEFAULT_ENDPOINT, discover_simulators
-    from protocol.keys import stream_all, stream_key
-    from protocol.transport import open_zenoh
+    from covrl.protocol.client import DEFAULT_ENDPOINT, discover_simulators
+    from covrl.protocol.keys import stream_all, stream_key
+    from covrl.protocol.transport import open_zenoh
 
     if args.fps <= 0 or (args.frames is not None and args.frames < 1):
         print("covrl watch: --fps must be positive and --frames at least 1", file=sys.stderr)

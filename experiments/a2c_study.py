@@ -16,7 +16,7 @@ sampled and with most-likely actions, and records what the agent learned:
 - ``drift``: that average (east, west, north, south) twenty times during training: which way
   the policy pushes the robot, and how that changes while it learns.
 
-Training runs in this process (:class:`~sim_server.in_process.InProcessClient`: the very world
+Training runs in this process (:class:`~covrl.sim_server.in_process.InProcessClient`: the very world
 code the simulator process serves, minus Zenoh) so that the study fits in an afternoon; so
 does evaluation. Models worth shipping are evaluated again through a simulator process with
 ``covrl eval``.
@@ -48,15 +48,15 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from agents.batch import PolicyAgent
-from agents.checkpoints import save_checkpoint
-from evaluation.metrics import episode_metrics, summarize
-from evaluation.runner import evaluate
-from rules.scenarios import read_scenarios
-from sim_server.in_process import InProcessClient, InProcessSession
-from trainer.hyperparams import default_hyperparams, model_kwargs
-from trainer.remote_env import env_settings
-from trainer.vec_env import RemoteVecEnv
+from covrl.agents.batch import PolicyAgent
+from covrl.agents.checkpoints import save_checkpoint
+from covrl.evaluation.metrics import episode_metrics, summarize
+from covrl.evaluation.runner import evaluate
+from covrl.rules.scenarios import read_scenarios
+from covrl.sim_server.in_process import InProcessClient, InProcessSession
+from covrl.trainer.hyperparams import default_hyperparams, model_kwargs
+from covrl.trainer.remote_env import env_settings
+from covrl.trainer.vec_env import RemoteVecEnv
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios" / "open-100.jsonl"
 # East, north-east, ..., south-east: the paper observation's ray order (PROTOCOL.md section 7).

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.batch import Agent, make_agent
-from evaluation.evaluate_cmd import load_model_agent, read_scenarios, run_agents
+from covrl.agents.batch import Agent, make_agent
+from covrl.evaluation.evaluate_cmd import load_model_agent, read_scenarios, run_agents
 
 
 def timed(agent: Agent) -> Agent:

@@ -3,9 +3,9 @@
 The wire specification is ``PROTOCOL.md`` beside this file.
 """
 
-from protocol.client import RemoteSession, SimClient, discover_simulators
-from protocol.codec import ALLOWED_DTYPES, decode, decode_map, encode
-from protocol.errors import (
+from covrl.protocol.client import RemoteSession, SimClient, discover_simulators
+from covrl.protocol.codec import ALLOWED_DTYPES, decode, decode_map, encode
+from covrl.protocol.errors import (
     CLIENT_ERROR_CODES,
     ERROR_CODES,
     ProtocolError,
@@ -13,7 +13,7 @@ from protocol.errors import (
     SimulatorLost,
     SimulatorUnreachable,
 )
-from protocol.keys import (
+from covrl.protocol.keys import (
     CLIENT_TOKEN_ALL,
     SIM_TOKEN_ALL,
     client_id_from_token,
@@ -27,9 +27,9 @@ from protocol.keys import (
     stream_key,
     validate_id,
 )
-from protocol.spaces import box, discrete, validate_space
-from protocol.transport import make_config, open_zenoh, validate_endpoint
-from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible, parse_version
+from covrl.protocol.spaces import box, discrete, validate_space
+from covrl.protocol.transport import make_config, open_zenoh, validate_endpoint
+from covrl.protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible, parse_version
 
 __all__ = [
     "RemoteSession", "SimClient", "discover_simulators",

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from protocol.conformance import all_passed, format_results, run_conformance
+from covrl.protocol.conformance import all_passed, format_results, run_conformance
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

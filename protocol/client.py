@@ -2,7 +2,7 @@
 
 Usage::
 
-    from protocol.client import SimClient
+    from covrl.protocol.client import SimClient
 
     with SimClient("tcp/127.0.0.1:7447") as client:
         session = client.create(num_envs=8, width=9, height=9, obstacles=5, seed=0)
@@ -12,7 +12,7 @@ Usage::
 
 Every request is one Zenoh query on ``covrl/sim/{sim}/rpc/{op}``; the first reply is the
 answer (PROTOCOL.md sections 1 and 4). The client watches the simulator's liveliness token and,
-once it disappears, every request raises :class:`~protocol.errors.SimulatorLost`.
+once it disappears, every request raises :class:`~covrl.protocol.errors.SimulatorLost`.
 
 Replies are authenticated by their sender: Zenoh tells which Zenoh session replied (the reply's
 replier id). ``hello`` is sent to every queryable on the key and waits for all of them: if two
@@ -36,12 +36,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from protocol import keys, suspension
-from protocol.codec import decode, decode_map, encode
-from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
-from protocol.spaces import validate_space
-from protocol.transport import check_not_forked, open_zenoh
-from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible
+from covrl.protocol import keys, suspension
+from covrl.protocol.codec import decode, decode_map, encode
+from covrl.protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
+from covrl.protocol.spaces import validate_space
+from covrl.protocol.transport import check_not_forked, open_zenoh
+from covrl.protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible
 
 logger = logging.getLogger("covrl.client")
 
@@ -59,7 +59,7 @@ _SUSPENSION_WINDOW = 5.0
 def discover_simulators(zsession: zenoh.Session, timeout: float = 1.0) -> list[str]:
     """List the ids of the simulators alive, by a liveliness query on ``covrl/alive/sim/*``.
 
-    :param zsession: an open Zenoh session (see :func:`protocol.transport.open_zenoh`)
+    :param zsession: an open Zenoh session (see :func:`covrl.protocol.transport.open_zenoh`)
     :param timeout: how long to wait for the answers, in seconds
     :return: the simulator ids, sorted, without duplicates
     """
@@ -496,7 +496,7 @@ class RemoteSession:
     :ivar stream: the session's stream id (protocol 1.2): ``covrl watch --stream`` shows its frames;
         not a secret, it grants nothing else. None when the simulator sent none (no stream, or older)
     :ivar num_envs: number of environments stepped together
-    :ivar observation_space: the observation Space map (see :mod:`protocol.spaces`)
+    :ivar observation_space: the observation Space map (see :mod:`covrl.protocol.spaces`)
     :ivar action_space: the action Space map
     :ivar settings: the settings in force, defaults filled in
     """

@@ -18,7 +18,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from protocol.errors import ProtocolError
+from covrl.protocol.errors import ProtocolError
 
 # NumPy type strings allowed in an Array (explicit byte order, PROTOCOL.md section 3).
 ALLOWED_DTYPES: tuple[str, ...] = (

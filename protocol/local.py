@@ -43,7 +43,7 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 class LocalSimulator:
     """
-    A ``python -m sim_server serve`` child process listening on ``tcp/127.0.0.1:<port>``.
+    A ``python -m covrl.sim_server serve`` child process listening on ``tcp/127.0.0.1:<port>``.
 
     Use it as a context manager::
 
@@ -68,7 +68,7 @@ class LocalSimulator:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.ready_timeout = ready_timeout
         self.command = [
-            sys.executable, "-m", "sim_server", "serve",
+            sys.executable, "-m", "covrl.sim_server", "serve",
             "--listen", self.endpoint, "--id", self.sim_id, *extra_args,
         ]  # fmt: skip
         self.process: subprocess.Popen | None = None

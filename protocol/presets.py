@@ -4,14 +4,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from protocol.errors import ProtocolError
+from covrl.protocol.errors import ProtocolError
 
 
 def check_presets(client: Any, settings: dict[str, Any]) -> None:
     """
     Check that the simulator offers the presets ``settings`` ask for, before creating a session.
 
-    :param client: a :class:`~protocol.client.SimClient` (its ``hello`` reply lists the presets); a
+    :param client: a :class:`~covrl.protocol.client.SimClient` (its ``hello`` reply lists the presets); a
         client without one (an in-process stand-in) is not checked.
     :param settings: ``create`` settings; ``observation`` and ``reward`` default to ``"paper"``.
     :raises ProtocolError: ``invalid_settings`` naming the missing preset and what the simulator offers.

@@ -1,6 +1,6 @@
 """A small reference model of the coverage world of PROTOCOL.md section 7.
 
-The conformance suite (:mod:`protocol.conformance`) uses it to predict, from a Scenario and a
+The conformance suite (:mod:`covrl.protocol.conformance`) uses it to predict, from a Scenario and a
 sequence of actions, what any simulator must answer with the ``paper`` observation and reward:
 positions, coverage, collisions, rewards, episode ends. It is written from the spec alone and
 is deliberately plain Python (no physics), so that it is easy to check against the text.

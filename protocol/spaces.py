@@ -1,6 +1,6 @@
 """Space maps (PROTOCOL.md section 3): the observation and action spaces sent by ``create``.
 
-A Space is a plain dict, so it travels through :mod:`protocol.codec` unchanged:
+A Space is a plain dict, so it travels through :mod:`covrl.protocol.codec` unchanged:
 
 - ``{"type": "box", "shape": [...], "dtype": "<f4", "low": Array, "high": Array}``
 - ``{"type": "discrete", "n": int, "start": 0}``
@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from protocol.codec import ALLOWED_DTYPES
-from protocol.errors import ProtocolError
+from covrl.protocol.codec import ALLOWED_DTYPES
+from covrl.protocol.errors import ProtocolError
 
 
 def box(
@@ -74,7 +74,7 @@ def _bad(space: Any, reason: str) -> ProtocolError:
 def validate_space(space: Any) -> dict[str, Any]:
     """Check a decoded Space map.
 
-    :param space: the decoded value (arrays already NumPy, as :func:`protocol.codec.decode` gives)
+    :param space: the decoded value (arrays already NumPy, as :func:`covrl.protocol.codec.decode` gives)
     :return: ``space`` unchanged
     :raises ProtocolError: code ``bad_request`` describing the first problem found
     """

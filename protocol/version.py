@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from protocol.errors import ProtocolError
+from covrl.protocol.errors import ProtocolError
 
 # The protocol version this implementation speaks.
 PROTOCOL_VERSION: str = "1.3.0"

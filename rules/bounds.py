@@ -17,8 +17,8 @@ import math
 
 import numpy as np
 
-from rules.grid import MOVES
-from rules.scenarios import Scenario, coverable_mask
+from covrl.rules.grid import MOVES
+from covrl.rules.scenarios import Scenario, coverable_mask
 
 
 def lower_bound(scenario: Scenario, initial_coverage: str = "start") -> int:

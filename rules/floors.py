@@ -1,8 +1,8 @@
 """Layouts that look like floors: rooms joined by doorways, and aisles between rows of shelves.
 
-The paper draws its obstacles uniformly over the grid (:func:`rules.scenarios.random_layout`);
+The paper draws its obstacles uniformly over the grid (:func:`covrl.rules.scenarios.random_layout`);
 real coverage (cleaning, inspection, warehouses, fields) meets walls and rows. Both generators here
-return an ordinary :class:`~rules.scenarios.Scenario` (so files of them are read by every simulator
+return an ordinary :class:`~covrl.rules.scenarios.Scenario` (so files of them are read by every simulator
 that reads scenario files) whose every free cell is coverable from the start, and take all their
 randomness from the ``rng`` they are given: the same seed draws the same layouts.
 
@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from rules.grid import MAX_SIZE, MIN_SIZE
-from rules.scenarios import Scenario, has_free_neighbour, is_completable
+from covrl.rules.grid import MAX_SIZE, MIN_SIZE
+from covrl.rules.scenarios import Scenario, has_free_neighbour, is_completable
 
 LAYOUTS = ("rooms", "aisles")
 

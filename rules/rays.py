@@ -7,7 +7,7 @@ holds an obstacle (and 0 past the grid edge).
 
 from __future__ import annotations
 
-from rules.grid import MOVES
+from covrl.rules.grid import MOVES
 
 #: Ray directions as (dx, dy): E, NE, N, NW, W, SW, S, SE (counter-clockwise from the front, east).
 RAY_DIRECTIONS = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))

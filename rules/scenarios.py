@@ -1,7 +1,7 @@
 """Layouts of the coverage world: scenarios, the paper's random generator, coverability, files.
 
 A layout (a :class:`Scenario`) is a grid size, a start cell and a set of obstacle cells, in the
-coordinates of :mod:`rules.grid`.
+coordinates of :mod:`covrl.rules.grid`.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from typing import Iterable
 
 import numpy as np
 
-from rules.files import read_json_lines, write_atomic
-from rules.grid import MAX_SIZE, MIN_SIZE, MOVES
+from covrl.rules.files import read_json_lines, write_atomic
+from covrl.rules.grid import MAX_SIZE, MIN_SIZE, MOVES
 
 
 @dataclass(frozen=True)

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.errors import ProtocolError
-from rules.scenarios import random_layout
-from sim_server.settings import WorldSettings
+from covrl.protocol.errors import ProtocolError
+from covrl.rules.scenarios import random_layout
+from covrl.sim_server.settings import WorldSettings
 
 # Work units (about 4 microseconds each here).
 ENV_RESET_WORK = 200  # resetting one environment, besides its layout: ~0.8 ms
@@ -149,7 +149,7 @@ def _expected_completable_draws(settings: WorldSettings, obstacles: int) -> floa
 class Budget:
     """The simulator's budgets: work per request and memory of all open sessions together.
 
-    Not thread-safe by itself: :class:`~sim_server.session.SessionTable` calls it under its lock.
+    Not thread-safe by itself: :class:`~covrl.sim_server.session.SessionTable` calls it under its lock.
 
     :param max_request_work: most work units one request may cost
     :param max_memory_bytes: most bytes all open sessions may hold together

@@ -1,7 +1,7 @@
 """Command line of the simulator side: ``covrl sim serve|list``, ``covrl router``, ``covrl scenarios``.
 
-``register(subparsers)`` adds these to the ``covrl`` command; ``python -m sim_server`` offers
-the same subcommands at top level (``python -m sim_server serve ...`` == ``covrl sim serve ...``).
+``register(subparsers)`` adds these to the ``covrl`` command; ``python -m covrl.sim_server`` offers
+the same subcommands at top level (``python -m covrl.sim_server serve ...`` == ``covrl sim serve ...``).
 Each subparser sets ``func(args) -> int`` (the exit code).
 """
 
@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from protocol.keys import validate_id
-from rules.floors import LAYOUTS as FLOOR_LAYOUTS
-from rules.floors import aisles_layout, rooms_layout
+from covrl.protocol.keys import validate_id
+from covrl.rules.floors import LAYOUTS as FLOOR_LAYOUTS
+from covrl.rules.floors import aisles_layout, rooms_layout
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 DEFAULT_ROUTER_LISTEN = "tcp/0.0.0.0:7447"
@@ -129,9 +129,9 @@ def describe_endpoints(listen: list[str] | None, connect: list[str] | None, conf
 
 def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``serve``: run a simulator until SIGINT/SIGTERM."""
-    from sim_server.budget import DEFAULT_MAX_MEMORY_BYTES, DEFAULT_MAX_REQUEST_WORK
-    from sim_server.server import DEFAULT_MAX_ENVS, DEFAULT_MAX_REQUEST_BYTES, DEFAULT_MAX_SESSIONS
-    from sim_server.session import DEFAULT_MAX_SESSIONS_PER_CLIENT
+    from covrl.sim_server.budget import DEFAULT_MAX_MEMORY_BYTES, DEFAULT_MAX_REQUEST_WORK
+    from covrl.sim_server.server import DEFAULT_MAX_ENVS, DEFAULT_MAX_REQUEST_BYTES, DEFAULT_MAX_SESSIONS
+    from covrl.sim_server.session import DEFAULT_MAX_SESSIONS_PER_CLIENT
 
     parser = subparsers.add_parser(
         "serve",
@@ -161,8 +161,8 @@ def run_serve(args: argparse.Namespace) -> int:
 
     :return: 0 after a clean shutdown, 2 when Zenoh cannot be opened with the given options
     """
-    from protocol.transport import open_zenoh
-    from sim_server.server import SIMULATOR_NAME, SimServer
+    from covrl.protocol.transport import open_zenoh
+    from covrl.sim_server.server import SIMULATOR_NAME, SimServer
 
     stop = StopSignal()
     _setup_logging(args.log_level)
@@ -232,7 +232,7 @@ def discover(zsession: Any, duration: float) -> list[str]:
     """
     import zenoh
 
-    from protocol.keys import SIM_TOKEN_ALL, sim_id_from_token
+    from covrl.protocol.keys import SIM_TOKEN_ALL, sim_id_from_token
 
     alive: set[str] = set()
     lock = threading.Lock()
@@ -263,8 +263,8 @@ def query_status(zsession: Any, sim_id: str, timeout: float) -> dict[str, Any] |
     :param timeout: seconds to wait for the reply
     :return: the status reply, or None when the simulator did not answer with one
     """
-    from protocol.codec import decode_map, encode
-    from protocol.keys import rpc_key
+    from covrl.protocol.codec import decode_map, encode
+    from covrl.protocol.keys import rpc_key
 
     for reply in zsession.get(rpc_key(sim_id, "status"), payload=encode({}), timeout=timeout):
         if reply.ok is not None:
@@ -299,7 +299,7 @@ def run_list(args: argparse.Namespace) -> int:
 
     :return: 0 when simulators were found, 1 when none was (a hint is printed), 2 on bad Zenoh options
     """
-    from protocol.transport import open_zenoh
+    from covrl.protocol.transport import open_zenoh
 
     connect = args.connect or ([] if args.zenoh_config else [DEFAULT_CONNECT])
     try:
@@ -345,7 +345,7 @@ def run_router(args: argparse.Namespace) -> int:
     """
     import zenoh
 
-    from protocol.transport import make_config
+    from covrl.protocol.transport import make_config
 
     stop = StopSignal()
     _setup_logging(args.log_level)
@@ -408,8 +408,8 @@ def run_scenarios(args: argparse.Namespace) -> int:
     :return: 0, or 2 when no such layout can be drawn (e.g. too many obstacles) or an option does
         not apply to the layout
     """
-    from rules.grid import MAX_SIZE, MIN_SIZE
-    from rules.scenarios import random_layout, write_scenarios
+    from covrl.rules.grid import MAX_SIZE, MIN_SIZE
+    from covrl.rules.scenarios import random_layout, write_scenarios
 
     def refuse(message: str) -> int:
         print(f"covrl scenarios: {message}", file=sys.stderr)

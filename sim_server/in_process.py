@@ -1,9 +1,9 @@
 """The simulator in this process, behind the same interface as a remote one.
 
 :class:`InProcessSession` answers ``reset`` and ``step`` with the very maps a simulator process
-sends (the :class:`~sim_server.world.CoverageWorld` builds them), and :class:`InProcessClient`
-opens such sessions with ``create(**settings)`` like :class:`protocol.client.SimClient`. So the
-trainer's :class:`~trainer.vec_env.RemoteVecEnv` and the evaluation loop run unchanged on them,
+sends (the :class:`~covrl.sim_server.world.CoverageWorld` builds them), and :class:`InProcessClient`
+opens such sessions with ``create(**settings)`` like :class:`covrl.protocol.client.SimClient`. So the
+trainer's :class:`~covrl.trainer.vec_env.RemoteVecEnv` and the evaluation loop run unchanged on them,
 minus Zenoh and the codec: the in-process baseline of the benchmarks, and fast bulk checks in
 tests. Results that are reported go through a simulator process like everything else.
 """
@@ -14,8 +14,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from sim_server.settings import WorldSettings
-from sim_server.world import CoverageWorld
+from covrl.sim_server.settings import WorldSettings
+from covrl.sim_server.world import CoverageWorld
 
 
 class InProcessSession:
@@ -46,7 +46,7 @@ class InProcessSession:
 
 
 class InProcessClient:
-    """Stands in for :class:`protocol.client.SimClient`: ``create`` builds a local world.
+    """Stands in for :class:`covrl.protocol.client.SimClient`: ``create`` builds a local world.
 
     Usage::
 

@@ -2,9 +2,9 @@
 
 Each preset has a ``space(settings)`` (the Space map sent in ``create``'s reply) and a
 ``build(world, index)`` that returns the observations of environments ``index`` of a
-:class:`~sim_server.world.CoverageWorld` as one array ``(len(index), *shape)``. Every preset is
+:class:`~covrl.sim_server.world.CoverageWorld` as one array ``(len(index), *shape)``. Every preset is
 map-less: it uses only what the robot has sensed and where it has been. The layouts themselves
-are the shared rules of :mod:`rules.observation`.
+are the shared rules of :mod:`covrl.rules.observation`.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from protocol.spaces import box
-from rules.observation import PAPER_SIZE, egocentric_observation, egocentric_size, paper_observation
+from covrl.protocol.spaces import box
+from covrl.rules.observation import PAPER_SIZE, egocentric_observation, egocentric_size, paper_observation
 
 
 def _unit_box(size: int) -> dict:
@@ -23,13 +23,13 @@ def _unit_box(size: int) -> dict:
 
 
 class PaperObservation:
-    """The paper's state (eq. 14), scaled to [0, 1] (:mod:`rules.observation`).
+    """The paper's state (eq. 14), scaled to [0, 1] (:mod:`covrl.rules.observation`).
 
     Observation space: ``Box(0, 1, (11,), float32)``.
 
     ``settings`` is anything with ``width`` and ``height`` (a
-    :class:`~sim_server.settings.WorldSettings`), ``world`` anything with the
-    :class:`~sim_server.world.CoverageWorld` attributes ``settings``, ``position``, ``sensors``
+    :class:`~covrl.sim_server.settings.WorldSettings`), ``world`` anything with the
+    :class:`~covrl.sim_server.world.CoverageWorld` attributes ``settings``, ``position``, ``sensors``
     and ``covered``.
     """
 
@@ -48,13 +48,13 @@ class PaperObservation:
 
 
 class EgocentricObservation:
-    """A robot-centred window over the robot's own memory of the grid (:mod:`rules.observation`).
+    """A robot-centred window over the robot's own memory of the grid (:mod:`covrl.rules.observation`).
 
     Observation space: ``Box(0, 1, (3 * (2*height - 1) * (2*width - 1),), float32)``. The robot
     is always at the window's centre, so the policy learns moves relative to what it sees around it.
 
     ``world`` is anything with the attributes ``position``, ``covered_grid`` and ``seen_obstacles``
-    of a :class:`~sim_server.world.CoverageWorld`.
+    of a :class:`~covrl.sim_server.world.CoverageWorld`.
     """
 
     name = "egocentric"

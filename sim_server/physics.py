@@ -3,7 +3,7 @@
 The robot is a kinematic circle and each obstacle a static circle (a robot-sized cylinder seen
 from above) on the space's static body, both snapped to cell centres
 (cell ``(x, y)`` has its centre at ``(x + 0.5, y + 0.5)``). The robot senses with eight rays
-(pymunk segment queries) from its centre, in the directions of :mod:`rules.rays`, each
+(pymunk segment queries) from its centre, in the directions of :mod:`covrl.rules.rays`, each
 reaching the centre of the adjacent cell; a move is blocked when the robot's body, swept from
 its cell centre to the next one, touches an obstacle (a pymunk segment query with the robot's
 radius).
@@ -20,7 +20,7 @@ from typing import Iterable
 import numpy as np
 import pymunk
 
-from rules.rays import RAY_DIRECTIONS
+from covrl.rules.rays import RAY_DIRECTIONS
 
 # Obstacles are discs a little smaller than a cell. A disc, unlike a box, meets a diagonal ray
 # squarely (a box would be touched exactly at its corner, where a ray query is ill-conditioned),

@@ -2,7 +2,7 @@
 
 The simulator answers light requests (``hello``, ``status``, and the ``reset``/``step``/``close``
 of light sessions) at once on Zenoh's threads. Requests that may take long (every ``create``,
-and every request on a session whose full reset is heavy, see :mod:`sim_server.budget`) go to
+and every request on a session whose full reset is heavy, see :mod:`covrl.sim_server.budget`) go to
 a :class:`FairScheduler` instead: one worker thread runs them, taking the clients with waiting
 requests in turn (round robin), so that a client queueing many heavy requests delays another
 client's by at most one of its own, and the light requests of everybody never wait for them.
@@ -19,7 +19,7 @@ import time
 from collections import OrderedDict, deque
 from typing import Callable
 
-from protocol.errors import ProtocolError
+from covrl.protocol.errors import ProtocolError
 
 logger = logging.getLogger("covrl.sim")
 

@@ -13,9 +13,9 @@ one stream publisher per session, on the session's own random stream id (never t
 that publishes a Frame after each step and reset, but only while a subscriber matches.
 
 Sharing: every session is checked against the simulator's budgets at ``create``
-(:mod:`sim_server.budget`: work per request, memory of all sessions, sessions per client).
+(:mod:`covrl.sim_server.budget`: work per request, memory of all sessions, sessions per client).
 Light requests are answered at once on Zenoh's threads; ``create`` and the requests of heavy
-sessions are served one at a time, clients in turn (:mod:`sim_server.scheduler`), so no
+sessions are served one at a time, clients in turn (:mod:`covrl.sim_server.scheduler`), so no
 request holds up the light requests of others.
 
 Zenoh runs callbacks on its own threads, possibly several at once: the session table has its
@@ -33,9 +33,9 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from protocol.codec import decode_map, encode
-from protocol.errors import ProtocolError
-from protocol.keys import (
+from covrl.protocol.codec import decode_map, encode
+from covrl.protocol.errors import ProtocolError
+from covrl.protocol.keys import (
     CLIENT_TOKEN_ALL,
     client_id_from_token,
     client_token,
@@ -45,13 +45,13 @@ from protocol.keys import (
     stream_key,
     validate_id,
 )
-from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible
-from sim_server.budget import DEFAULT_MAX_MEMORY_BYTES, DEFAULT_MAX_REQUEST_WORK, Budget
-from rules.reward import REWARDS
-from sim_server.observations import OBSERVATIONS
-from sim_server.scheduler import FairScheduler, Task
-from sim_server.session import DEFAULT_MAX_SESSIONS_PER_CLIENT, Session, SessionTable
-from sim_server.settings import MAX_SEED
+from covrl.protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible
+from covrl.sim_server.budget import DEFAULT_MAX_MEMORY_BYTES, DEFAULT_MAX_REQUEST_WORK, Budget
+from covrl.rules.reward import REWARDS
+from covrl.sim_server.observations import OBSERVATIONS
+from covrl.sim_server.scheduler import FairScheduler, Task
+from covrl.sim_server.session import DEFAULT_MAX_SESSIONS_PER_CLIENT, Session, SessionTable
+from covrl.sim_server.settings import MAX_SEED
 
 logger = logging.getLogger("covrl.sim")
 
@@ -127,7 +127,7 @@ class SimServer:
     :param max_envs: the most environments in one session
     :param max_request_bytes: larger request payloads are refused with ``too_large``
     :param max_sessions_per_client: the most sessions one client may hold
-    :param max_request_work: the work budget of one request (:mod:`sim_server.budget`)
+    :param max_request_work: the work budget of one request (:mod:`covrl.sim_server.budget`)
     :param max_memory_bytes: the memory budget of all sessions together, in bytes
     """
 

@@ -1,10 +1,10 @@
 """Sessions of a simulator and the table that holds them (PROTOCOL.md sections 4.2-4.6).
 
-A :class:`Session` is one client's :class:`~sim_server.world.CoverageWorld` plus its
+A :class:`Session` is one client's :class:`~covrl.sim_server.world.CoverageWorld` plus its
 bookkeeping (owner, counters, the lock that serialises its ``step`` and ``reset``).
 The :class:`SessionTable` creates, finds and closes sessions under one lock, enforces the
 simulator's limits (sessions in all and per client, the work and memory budgets of
-:mod:`sim_server.budget`), and remembers closed ids so that late requests get ``closed_session``.
+:mod:`covrl.sim_server.budget`), and remembers closed ids so that late requests get ``closed_session``.
 This module knows nothing about Zenoh: the server attaches a stream publisher to each session.
 """
 
@@ -17,10 +17,10 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from protocol.errors import ProtocolError
-from sim_server.budget import Budget, SessionCost, estimate
-from sim_server.settings import WorldSettings
-from sim_server.world import CoverageWorld
+from covrl.protocol.errors import ProtocolError
+from covrl.sim_server.budget import Budget, SessionCost, estimate
+from covrl.sim_server.settings import WorldSettings
+from covrl.sim_server.world import CoverageWorld
 
 # How long closed session ids are remembered (PROTOCOL.md 4.5: "at least an hour").
 CLOSED_MEMORY_SECONDS = 3600.0
@@ -117,7 +117,7 @@ class SessionTable:
     :param max_sessions: the most sessions open at once (``limit_reached`` beyond)
     :param max_envs: the most environments in one session (``invalid_settings`` beyond)
     :param max_sessions_per_client: the most sessions one client may hold (``limit_reached`` beyond)
-    :param budget: the work and memory budgets (default: :class:`~sim_server.budget.Budget`'s)
+    :param budget: the work and memory budgets (default: :class:`~covrl.sim_server.budget.Budget`'s)
     """
 
     def __init__(self, max_sessions: int = 64, max_envs: int = 1024,

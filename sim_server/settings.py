@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
-from protocol.errors import ProtocolError
-from rules.grid import MAX_SIZE, MIN_SIZE
-from rules.reward import REWARDS
-from rules.scenarios import Scenario
-from sim_server.observations import OBSERVATIONS
+from covrl.protocol.errors import ProtocolError
+from covrl.rules.grid import MAX_SIZE, MIN_SIZE
+from covrl.rules.reward import REWARDS
+from covrl.rules.scenarios import Scenario
+from covrl.sim_server.observations import OBSERVATIONS
 
 INITIAL_COVERAGE = ("start", "window")
 MAX_EPISODE_STEPS = 1_000_000

@@ -6,10 +6,10 @@ replies of PROTOCOL.md sections 4.3 and 4.4.
 
 **Action space**: ``Discrete(4)``: 0 east (x+1), 1 west (x-1), 2 north (y+1), 3 south (y-1).
 
-**Observation space**: set by the observation preset (:mod:`sim_server.observations`); the
+**Observation space**: set by the observation preset (:mod:`covrl.sim_server.observations`); the
 default, ``paper``, is ``Box(0, 1, (11,), float32)``: position, eight ray readings, covered count.
 
-**Rewards**: set by the reward preset (:mod:`rules.reward`); the default, ``paper``, is
+**Rewards**: set by the reward preset (:mod:`covrl.rules.reward`); the default, ``paper``, is
 ``-0.1`` per step, ``+0.1`` per newly covered cell, ``-10`` for a collision or ``+0.01`` for a
 safe move, and ``+10`` on completing the coverage.
 
@@ -22,9 +22,9 @@ is covered (success); truncated after ``max_steps`` steps. A move off the grid l
 place and is not a collision. After every non-colliding step the robot's cell and its eight
 neighbours are covered.
 
-**Arguments**: a :class:`~sim_server.settings.WorldSettings`.
+**Arguments**: a :class:`~covrl.sim_server.settings.WorldSettings`.
 
-Physics: each environment has a pymunk space (:class:`~sim_server.physics.CellPhysics`). Moves
+Physics: each environment has a pymunk space (:class:`~covrl.sim_server.physics.CellPhysics`). Moves
 are checked with a pymunk sweep of the robot's body and the sensors are pymunk ray queries.
 The world is static within an episode, so the eight readings of a cell are queried once per
 episode, the first time the robot stands on it, and remembered until the next reset; so is the
@@ -38,15 +38,15 @@ import reprlib
 
 import numpy as np
 
-from protocol.errors import ProtocolError
-from protocol.spaces import discrete
-from rules.grid import MOVES
-from rules.rays import RAY_DIRECTIONS, RAY_OF_MOVE
-from rules.reward import REWARDS
-from rules.scenarios import Scenario, coverable_mask, random_layout
-from sim_server.observations import OBSERVATIONS
-from sim_server.physics import CellPhysics
-from sim_server.settings import WorldSettings
+from covrl.protocol.errors import ProtocolError
+from covrl.protocol.spaces import discrete
+from covrl.rules.grid import MOVES
+from covrl.rules.rays import RAY_DIRECTIONS, RAY_OF_MOVE
+from covrl.rules.reward import REWARDS
+from covrl.rules.scenarios import Scenario, coverable_mask, random_layout
+from covrl.sim_server.observations import OBSERVATIONS
+from covrl.sim_server.physics import CellPhysics
+from covrl.sim_server.settings import WorldSettings
 
 _MOVES = np.array(MOVES, dtype=np.int32)  # (4, 2) dx, dy per action
 # The ray that looks the way each action moves (E, W, N, S) — the robot knows that move is blocked.

@@ -5,7 +5,7 @@ its own free loopback port with multicast scouting disabled, so tests never see 
 
 Fixtures
     ``start_sim_server``  factory: ``start_sim_server(*extra_args, sim_id=None)`` starts
-                          ``python -m sim_server serve --listen tcp/127.0.0.1:<free port> --id <id>``
+                          ``python -m covrl.sim_server serve --listen tcp/127.0.0.1:<free port> --id <id>``
                           and returns a :class:`SimProcess` once its ready line is printed;
                           at teardown every process still running gets SIGTERM and must exit 0.
     ``sim_server``        one default simulator: yields ``(endpoint, sim_id)``.
@@ -38,10 +38,10 @@ from typing import Any, Callable, Iterator
 import pytest
 import zenoh
 
-from protocol.codec import decode, encode
-from protocol.keys import client_token, rpc_key, sim_token
-from protocol.transport import open_zenoh
-from protocol.version import PROTOCOL_VERSION
+from covrl.protocol.codec import decode, encode
+from covrl.protocol.keys import client_token, rpc_key, sim_token
+from covrl.protocol.transport import open_zenoh
+from covrl.protocol.version import PROTOCOL_VERSION
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 READY_TIMEOUT = 30.0  # seconds a simulator may take to print its ready line
@@ -62,7 +62,7 @@ def unique_id(prefix: str = "test") -> str:
 
 
 class SimProcess:
-    """A ``python -m sim_server serve`` subprocess listening on a loopback port.
+    """A ``python -m covrl.sim_server serve`` subprocess listening on a loopback port.
 
     stdout is drained by a thread (lines are kept in :attr:`stdout_lines`); stderr (the log)
     goes to a temporary file readable with :meth:`log`.
@@ -79,7 +79,7 @@ class SimProcess:
         self._lines: queue.Queue[str | None] = queue.Queue()
         self._stderr = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
         command = [
-            sys.executable, "-m", "sim_server", "serve",
+            sys.executable, "-m", "covrl.sim_server", "serve",
             "--listen", self.endpoint, "--id", self.sim_id, *extra_args,
         ]
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}

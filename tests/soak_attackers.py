@@ -30,10 +30,10 @@ import zenoh
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from protocol.codec import encode  # noqa: E402
-from protocol.keys import client_token, rpc_key, rpc_queryable  # noqa: E402
-from protocol.transport import open_zenoh  # noqa: E402
-from protocol.version import PROTOCOL_VERSION  # noqa: E402
+from covrl.protocol.codec import encode  # noqa: E402
+from covrl.protocol.keys import client_token, rpc_key, rpc_queryable  # noqa: E402
+from covrl.protocol.transport import open_zenoh  # noqa: E402
+from covrl.protocol.version import PROTOCOL_VERSION  # noqa: E402
 
 OPS = ("hello", "create", "reset", "step", "close", "status")
 TIMEOUT = 10.0
@@ -74,7 +74,7 @@ class Attacker:
         reply = self.request("create", {"client": client_id or self.client_id, "settings": settings})
         if reply is None or reply.ok is None:
             return None
-        from protocol.codec import decode_map
+        from covrl.protocol.codec import decode_map
 
         return decode_map(reply.ok.payload.to_bytes(), "create reply")["session"]
 

@@ -4,7 +4,7 @@ egocentric``, ``covrl imitate`` and ``covrl eval`` with every agent, with the ep
 covrl's own simulator on the same scenario files.
 
 The trainer builds the egocentric observation and the action masks from the paper's
-observation (:mod:`agents.memory`); the shipped models, trained on covrl's simulator-side
+observation (:mod:`covrl.agents.memory`); the shipped models, trained on covrl's simulator-side
 egocentric preset, play exactly as they did there.
 """
 
@@ -25,17 +25,17 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT, SimProcess, free_port, unique_id
-from agents.batch import PolicyAgent
-from agents.checkpoints import read_settings
+from covrl.agents.batch import PolicyAgent
+from covrl.agents.checkpoints import read_settings
 from covrl.cli import main as covrl
-from evaluation.episodes import Episode, read_trajectories
-from evaluation.evaluate_cmd import load_model_agent, run_agents
-from protocol.client import SimClient
-from protocol.errors import ProtocolError
-from rules.scenarios import random_layout, read_scenarios
-from trainer.imitation import run_imitation
-from trainer.train import run_training
-from trainer.vec_env import RemoteVecEnv
+from covrl.evaluation.episodes import Episode, read_trajectories
+from covrl.evaluation.evaluate_cmd import load_model_agent, run_agents
+from covrl.protocol.client import SimClient
+from covrl.protocol.errors import ProtocolError
+from covrl.rules.scenarios import random_layout, read_scenarios
+from covrl.trainer.imitation import run_imitation
+from covrl.trainer.train import run_training
+from covrl.trainer.vec_env import RemoteVecEnv
 
 MINIMAL_SIM = REPO_ROOT / "examples" / "minimal_sim" / "minimal_sim.py"
 MODELS = sorted((REPO_ROOT / "models").glob("*.zip"))
@@ -134,7 +134,7 @@ class SimulatorSidePolicy(PolicyAgent):
 
 @pytest.mark.parametrize("path", EGOCENTRIC_MODELS, ids=[p.stem for p in EGOCENTRIC_MODELS])
 def test_shipped_egocentric_models_play_agent_side_as_they_played_on_the_simulators_preset(sims, path):
-    from agents.checkpoints import load_policy
+    from covrl.agents.checkpoints import load_policy
 
     model, settings = load_policy(path, device="cpu")
     scenarios = read_scenarios(REPO_ROOT / "scenarios" / "obstacles5-100.jsonl")[:8]
@@ -248,7 +248,7 @@ def test_covrl_train_connects_to_several_endpoints_in_one_session_and_trains_ove
 
 def test_grid_size_options_and_environment_settings_given_as_hyperparameters(tmp_path, capsys):
     from covrl.cli import build_parser
-    from trainer.train import UsageError
+    from covrl.trainer.train import UsageError
 
     parser = build_parser()
     args = parser.parse_args(["train", "--algo", "ppo", "--width", "12", "--height", "5", "--connect", "tcp/a:1", "--connect", "tcp/b:2"])
@@ -266,7 +266,7 @@ def test_grid_size_options_and_environment_settings_given_as_hyperparameters(tmp
 def test_the_gymnasium_faces_compute_the_egocentric_observation_agent_side_on_a_paper_only_simulator(sims):
     import gymnasium as gym
 
-    from trainer.remote_env import RemoteCoverageEnv
+    from covrl.trainer.remote_env import RemoteCoverageEnv
 
     layouts = [s.to_dict() for s in read_scenarios(REPO_ROOT / "scenarios" / "obstacles5-100.jsonl")[:6]]
     actions = np.random.default_rng(4).integers(0, 4, size=(40, 3))

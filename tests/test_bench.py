@@ -26,7 +26,7 @@ def run_bench(*args: str) -> dict[str, Any]:
 
 
 def assert_latency_figures(figures: dict[str, Any]) -> None:
-    """A :func:`benchmarks.timing.summarise` dict: the keys, every number positive, p99 >= p50."""
+    """A :func:`covrl.benchmarks.timing.summarise` dict: the keys, every number positive, p99 >= p50."""
     assert set(figures) == LATENCY_KEYS
     assert all(figures[key] > 0 for key in LATENCY_KEYS)
     assert figures["p99_us"] >= figures["p50_us"]

@@ -12,7 +12,7 @@ import pytest
 from conftest import REPO_ROOT, covrl_in_process, free_port
 from covrl import __version__
 from covrl.cli import build_parser
-from trainer.hyperparams import HyperparamError, resolve_hyperparams
+from covrl.trainer.hyperparams import HyperparamError, resolve_hyperparams
 
 COVRL = [sys.executable, "-m", "covrl"]
 

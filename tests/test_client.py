@@ -1,4 +1,4 @@
-"""protocol.client.SimClient against a real ``python -m sim_server serve`` over loopback Zenoh.
+"""protocol.client.SimClient against a real ``python -m covrl.sim_server serve`` over loopback Zenoh.
 
 Discovery, handshake, create/reset/step/close through RemoteSession, error mapping, the
 unreachable error, and lost detection when the simulator process dies.
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT, SimProcess, free_port, unique_id
-from protocol.client import RemoteSession, SimClient, discover_simulators
-from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
-from protocol.transport import open_zenoh
-from protocol.version import PROTOCOL_VERSION
+from covrl.protocol.client import RemoteSession, SimClient, discover_simulators
+from covrl.protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
+from covrl.protocol.transport import open_zenoh
+from covrl.protocol.version import PROTOCOL_VERSION
 
 POLL_TIMEOUT = 20.0  # seconds to wait for something asynchronous (liveliness)
 
@@ -258,9 +258,9 @@ def test_request_right_after_a_crash_is_lost(sim: SimProcess, client: SimClient)
 
 
 def test_major_version_mismatch_is_refused(sim: SimProcess, monkeypatch: pytest.MonkeyPatch):
-    import protocol.client
+    from covrl.protocol import client as protocol_client
 
-    monkeypatch.setattr(protocol.client, "PROTOCOL_VERSION", "2.0.0")
+    monkeypatch.setattr(protocol_client, "PROTOCOL_VERSION", "2.0.0")
     with pytest.raises(ProtocolError) as info:
         SimClient(sim.endpoint, sim_id=sim.sim_id, discover_timeout=POLL_TIMEOUT)
     assert info.value.code == "version_mismatch"
@@ -305,8 +305,8 @@ def _answers(client: SimClient) -> bool:
 SUSPENDED_CLIENT = """
 import sys, time
 import numpy as np
-from protocol.client import SimClient
-from protocol.errors import SimulatorLost
+from covrl.protocol.client import SimClient
+from covrl.protocol.errors import SimulatorLost
 
 client = SimClient(sys.argv[1], sim_id=sys.argv[2])
 session = client.create()

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from protocol.codec import ALLOWED_DTYPES, MAX_DEPTH, decode, decode_map, encode
-from protocol.errors import ProtocolError
+from covrl.protocol.codec import ALLOWED_DTYPES, MAX_DEPTH, decode, decode_map, encode
+from covrl.protocol.errors import ProtocolError
 
 
 def sample_array(dtype: str, shape: tuple[int, ...]) -> np.ndarray:

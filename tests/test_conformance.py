@@ -1,6 +1,6 @@
 """The conformance suite against both simulators, and against servers that break the protocol.
 
-- covrl's simulator (``python -m sim_server serve``) and the independent example simulator
+- covrl's simulator (``python -m covrl.sim_server serve``) and the independent example simulator
   (``examples/minimal_sim/minimal_sim.py``) must pass every check;
 - ``covrl conformance`` as a command exits 0 and prints the checks;
 - a deliberately broken queryable, and the example simulator with its seeding broken, make the
@@ -29,13 +29,13 @@ import pytest
 import zenoh
 
 from conftest import REPO_ROOT, free_port, unique_id
-from protocol.codec import encode
-from protocol.client import SimClient
-from protocol.conformance import CheckFailed, CheckResult, ConformanceSuite, all_passed, format_results, run_conformance
-from protocol.conformance.discovery import check_discovery
-from protocol.keys import rpc_queryable, sim_token
-from protocol.transport import open_zenoh
-from protocol.version import PROTOCOL_VERSION
+from covrl.protocol.codec import encode
+from covrl.protocol.client import SimClient
+from covrl.protocol.conformance import CheckFailed, CheckResult, ConformanceSuite, all_passed, format_results, run_conformance
+from covrl.protocol.conformance.discovery import check_discovery
+from covrl.protocol.keys import rpc_queryable, sim_token
+from covrl.protocol.transport import open_zenoh
+from covrl.protocol.version import PROTOCOL_VERSION
 
 MINIMAL_SIM = REPO_ROOT / "examples" / "minimal_sim" / "minimal_sim.py"
 READY_TIMEOUT = 30.0
@@ -366,7 +366,7 @@ def test_a_1_2_simulator_works_with_this_client_and_suite() -> None:
 def test_suite_fails_a_simulator_whose_frames_carry_the_session_id() -> None:
     """covrl's simulator with its frames also carrying ``session`` (the full session id, as in
     protocol 1.1) fails the stream check and nothing else."""
-    from sim_server.server import SimServer
+    from covrl.sim_server.server import SimServer
 
     class LeakyServer(SimServer):
         def _create(self, request: dict[str, Any]) -> dict[str, Any]:

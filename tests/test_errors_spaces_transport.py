@@ -8,8 +8,8 @@ import pickle
 import numpy as np
 import pytest
 
-from protocol.codec import decode, encode
-from protocol.errors import (
+from covrl.protocol.codec import decode, encode
+from covrl.protocol.errors import (
     CLIENT_ERROR_CODES,
     ERROR_CODES,
     ProtocolError,
@@ -17,8 +17,8 @@ from protocol.errors import (
     SimulatorLost,
     SimulatorUnreachable,
 )
-from protocol.spaces import box, discrete, validate_space
-from protocol.transport import make_config, open_zenoh, validate_endpoint
+from covrl.protocol.spaces import box, discrete, validate_space
+from covrl.protocol.transport import make_config, open_zenoh, validate_endpoint
 
 # -- errors ----------------------------------------------------------------------------------
 
@@ -197,7 +197,7 @@ def test_a_refused_client_mode_connection_mentions_credentials_and_tls(tmp_path)
 
 
 def test_open_hints_follow_the_configuration():
-    from protocol.transport import _open_hints
+    from covrl.protocol.transport import _open_hints
 
     assert "a listen port may already be in use" in _open_hints(make_config(listen=["tcp/127.0.0.1:7000"]))
     assert "credentials" not in _open_hints(make_config(listen=["tcp/127.0.0.1:7000"]))

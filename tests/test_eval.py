@@ -12,15 +12,15 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from agents.batch import make_agent
+from covrl.agents.batch import make_agent
 from conftest import RawClient
 from covrl.cli import main
-from evaluation.episodes import read_trajectories
-from evaluation.metrics import episode_metrics
-from evaluation.replay import replay_episode
-from evaluation.runner import evaluate, run_episodes
-from rules.scenarios import random_layout, read_scenarios, write_scenarios
-from sim_server.in_process import InProcessSession
+from covrl.evaluation.episodes import read_trajectories
+from covrl.evaluation.metrics import episode_metrics
+from covrl.evaluation.replay import replay_episode
+from covrl.evaluation.runner import evaluate, run_episodes
+from covrl.rules.scenarios import random_layout, read_scenarios, write_scenarios
+from covrl.sim_server.in_process import InProcessSession
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 AGENT_ROWS = ("random", "rollout")
@@ -42,8 +42,8 @@ class _PaperSpaces(gym.Env):
 def make_checkpoint(path: Path) -> Path:
     from stable_baselines3 import PPO
 
-    from agents.checkpoints import save_checkpoint
-    from trainer.remote_env import env_settings
+    from covrl.agents.checkpoints import save_checkpoint
+    from covrl.trainer.remote_env import env_settings
 
     model = PPO("MlpPolicy", _PaperSpaces(), n_steps=8, batch_size=8, seed=0, device="cpu")
     return save_checkpoint(model, path, {"algo": "ppo", "env": env_settings(obstacles=0)})
@@ -179,9 +179,9 @@ def test_eval_errors_say_what_to_do(tmp_path, capsys):
 
 
 def test_the_repo_scenario_sets_are_what_the_readme_commands_write(tmp_path):
-    # The README's exact commands, through `python -m sim_server scenarios` for the largest set.
+    # The README's exact commands, through `python -m covrl.sim_server scenarios` for the largest set.
     out = tmp_path / "obstacles10-500.jsonl"
-    command = [sys.executable, "-m", "sim_server", "scenarios", "--obstacles", "10", "--count", "500", "--seed", "10", "--out", str(out)]
+    command = [sys.executable, "-m", "covrl.sim_server", "scenarios", "--obstacles", "10", "--count", "500", "--seed", "10", "--out", str(out)]
     subprocess.run(command, cwd=REPO_ROOT, check=True, timeout=120)
     assert out.read_bytes() == (REPO_ROOT / "scenarios" / "obstacles10-500.jsonl").read_bytes()
     readme = (REPO_ROOT / "scenarios" / "README.md").read_text()

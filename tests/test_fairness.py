@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from conftest import RawClient
-from protocol.errors import ProtocolError
-from sim_server.budget import DEFAULT_MAX_REQUEST_WORK, LIGHT_SESSION_WORK, estimate
-from sim_server.scheduler import FairScheduler, Task
-from sim_server.settings import WorldSettings
+from covrl.protocol.errors import ProtocolError
+from covrl.sim_server.budget import DEFAULT_MAX_REQUEST_WORK, LIGHT_SESSION_WORK, estimate
+from covrl.sim_server.scheduler import FairScheduler, Task
+from covrl.sim_server.settings import WorldSettings
 
 
 def assert_error(reply: Any, code: str, *words: str) -> None:

@@ -7,7 +7,7 @@
   resumes the run, and that command works against a restarted simulator.
 - A trainer killed with SIGKILL has its sessions freed on the simulator (seen in ``status``).
 
-Simulators that only listen are ``python -m sim_server serve`` processes (the ``start_sim_server``
+Simulators that only listen are ``python -m covrl.sim_server serve`` processes (the ``start_sim_server``
 fixture); ``covrl sim serve`` connects one to a router.
 
 Detection times are printed as ``measured: ...`` lines (``pytest -s`` shows them); the tests
@@ -34,8 +34,8 @@ from deploy_helpers import (  # noqa: F401  (fixtures)
     start_sim,
     wait_until,
 )
-from protocol.client import SimClient
-from protocol.errors import SimulatorLost
+from covrl.protocol.client import SimClient
+from covrl.protocol.errors import SimulatorLost
 
 # A lease short enough for a quick test: a frozen peer is dropped after about this long.
 TEST_LEASE_MS = 1000

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT
-from rules.floors import aisles_layout, rooms_layout
-from rules.scenarios import is_completable, read_scenarios
+from covrl.rules.floors import aisles_layout, rooms_layout
+from covrl.rules.scenarios import is_completable, read_scenarios
 
 
 def longest_wall(grid: np.ndarray) -> int:
@@ -83,7 +83,7 @@ def test_impossible_parameters_fail_with_a_message_naming_them(call, named: str)
 
 
 def run_scenarios(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sim_server", "scenarios", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    return subprocess.run([sys.executable, "-m", "covrl.sim_server", "scenarios", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
 
 
 def test_the_scenarios_command_writes_floor_files_the_planner_covers_through_a_simulator(tmp_path: Path, sim_server: tuple[str, str]):

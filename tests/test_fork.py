@@ -23,7 +23,7 @@ SCENARIO_TIMEOUT = 120.0
 
 PRELUDE = """
 import sys
-from trainer.remote_env import RemoteCoverageEnv
+from covrl.trainer.remote_env import RemoteCoverageEnv
 
 ENDPOINT = sys.argv[1]
 
@@ -86,8 +86,8 @@ def test_a_client_inherited_by_a_forked_child_refuses_to_send(sim_server, tmp_pa
     endpoint, sim_id = sim_server
     result = run_scenario(tmp_path, endpoint, f"""
         import os
-        from protocol.client import SimClient
-        from protocol.transport import ForkedProcessError
+        from covrl.protocol.client import SimClient
+        from covrl.protocol.transport import ForkedProcessError
         client = SimClient(ENDPOINT, sim_id={sim_id!r})
         pid = os.fork()
         if pid == 0:

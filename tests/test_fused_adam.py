@@ -1,7 +1,7 @@
 """The fused Adam kernel that covrl asks for by default trains the very same PPO.
 
 Same seed, same layouts, same hyperparameters: one PPO with SB3's plain (for-loop) Adam, one
-with the fused kernel that :func:`trainer.hyperparams.model_kwargs` turns on. Their rollouts
+with the fused kernel that :func:`covrl.trainer.hyperparams.model_kwargs` turns on. Their rollouts
 and updates must agree to float rounding, so their parameters end up equal within tolerance.
 """
 
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from agents.checkpoints import algorithm_class
-from sim_server.in_process import InProcessClient
-from trainer.hyperparams import model_kwargs, resolve_hyperparams
-from trainer.vec_env import RemoteVecEnv
+from covrl.agents.checkpoints import algorithm_class
+from covrl.sim_server.in_process import InProcessClient
+from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
+from covrl.trainer.vec_env import RemoteVecEnv
 
 SMALL = ["n_steps=64", "batch_size=32", "n_epochs=2"]
 

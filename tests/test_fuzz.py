@@ -19,12 +19,12 @@ from hypothesis.extra import numpy as hnp
 
 from conftest import free_port, unique_id, wait_for_simulator
 from deploy_helpers import module_processes, start_sim  # noqa: F401  (fixture)
-from protocol.client import SimClient
-from protocol.codec import ALLOWED_DTYPES, decode, encode
-from protocol.errors import ERROR_CODES
-from protocol.keys import client_token, rpc_queryable, stream_key
-from protocol.transport import open_zenoh
-from protocol.version import PROTOCOL_VERSION
+from covrl.protocol.client import SimClient
+from covrl.protocol.codec import ALLOWED_DTYPES, decode, encode
+from covrl.protocol.errors import ERROR_CODES
+from covrl.protocol.keys import client_token, rpc_queryable, stream_key
+from covrl.protocol.transport import open_zenoh
+from covrl.protocol.version import PROTOCOL_VERSION
 
 MAX_REQUEST_BYTES = 4096
 MAX_ENVS = 4

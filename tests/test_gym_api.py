@@ -15,11 +15,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
-import trainer
-from protocol.client import SimClient
-from trainer.gym_vector import CoverageVectorEnv
-from trainer.registration import ENV_ID
-from trainer.remote_env import RemoteCoverageEnv
+from covrl import trainer
+from covrl.protocol.client import SimClient
+from covrl.trainer.gym_vector import CoverageVectorEnv
+from covrl.trainer.registration import ENV_ID
+from covrl.trainer.remote_env import RemoteCoverageEnv
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -39,8 +39,8 @@ def assert_numpy_info(info: dict) -> None:
 def test_the_id_is_registered_with_both_entry_points():
     assert trainer.ENV_ID == ENV_ID
     spec = gym.spec(ENV_ID)
-    assert spec.entry_point == "trainer.memory:make_coverage_env"  # RemoteCoverageEnv, in a RobotMemoryEnv for egocentric and local
-    assert spec.vector_entry_point == "trainer.gym_vector:CoverageVectorEnv"
+    assert spec.entry_point == "covrl.trainer.memory:make_coverage_env"  # RemoteCoverageEnv, in a RobotMemoryEnv for egocentric and local
+    assert spec.vector_entry_point == "covrl.trainer.gym_vector:CoverageVectorEnv"
 
 
 def test_gym_make_passes_gymnasium_env_checker_with_both_render_modes(sim_server):
@@ -244,7 +244,7 @@ def test_a_script_that_never_closes_its_envs_still_exits_and_stops_its_simulator
     """An open Zenoh session keeps a non-daemon thread: unreleased envs used to hang the interpreter's exit."""
     script = tmp_path / "forget.py"
     script.write_text(
-        "import gymnasium as gym, trainer\n"
+        "import gymnasium as gym\nfrom covrl import trainer\n"
         "single = gym.make(trainer.ENV_ID)\n"
         "vec = gym.make_vec(trainer.ENV_ID, num_envs=2)\n"
         "single.reset(); vec.reset()\n"

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT, covrl_in_process
-from agents.bitgrid import bit_grid
-from agents.checkpoints import load_policy, read_settings
-from agents.planners import RolloutPlanner
-from agents.robot_map import RobotMap
-from rules.observation import egocentric_memory
-from sim_server.in_process import InProcessSession
-from trainer.imitation import RolloutTeacher
+from covrl.agents.bitgrid import bit_grid
+from covrl.agents.checkpoints import load_policy, read_settings
+from covrl.agents.planners import RolloutPlanner
+from covrl.agents.robot_map import RobotMap
+from covrl.rules.observation import egocentric_memory
+from covrl.sim_server.in_process import InProcessSession
+from covrl.trainer.imitation import RolloutTeacher
 
 def covrl(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "covrl", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
@@ -199,7 +199,7 @@ def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_
 
 
 def test_the_shipped_imitation_planners_rounds_plot_as_one_line_per_run(tmp_path):
-    from evaluation.plot import imitation_series
+    from covrl.evaluation.plot import imitation_series
 
     series = imitation_series(read_settings(REPO_ROOT / "models" / "imitation-planner.zip"))
     runs = series["success"]

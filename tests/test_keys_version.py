@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import zenoh
 
-from protocol import keys
-from protocol.errors import ProtocolError
-from protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible, parse_version
+from covrl.protocol import keys
+from covrl.protocol.errors import ProtocolError
+from covrl.protocol.version import CAPABILITIES, PROTOCOL_VERSION, check_compatible, parse_version
 
 # -- ids -------------------------------------------------------------------------------------
 

@@ -11,10 +11,10 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks.echo import EchoClient, EchoProcess
-from benchmarks.socket_floor import SocketEchoClient, SocketEchoProcess
-from protocol.client import SimClient
-from protocol.transport import make_config
+from covrl.benchmarks.echo import EchoClient, EchoProcess
+from covrl.benchmarks.socket_floor import SocketEchoClient, SocketEchoProcess
+from covrl.protocol.client import SimClient
+from covrl.protocol.transport import make_config
 
 
 def test_a_spinning_client_gets_the_same_replies_as_a_blocking_one(sim_server):

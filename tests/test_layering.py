@@ -10,6 +10,11 @@ the ground floor up:
 - ``evaluation``, then ``trainer`` (which may use the evaluation: periodic evaluation, the
   imitation's teacher);
 - the tools on top: ``benchmarks``, ``covrl`` (the command line) and ``experiments``.
+
+The folders are installed as ``covrl``'s subpackages (``./trainer`` is ``covrl.trainer``), so the
+code imports ``covrl.trainer.train``; this test reads that as the folder ``trainer``, and an
+import of a bare folder name (``import trainer``) is an error of its own: it works only from the
+repository's root, never in an install.
 """
 
 from __future__ import annotations
@@ -38,13 +43,15 @@ ALLOWED: dict[str, set[str]] = {
 }
 #: packages that reach a simulator only through the protocol (a local simulator is a process).
 NEVER_SIMULATOR = ("agents", "evaluation", "trainer")
+#: the folders installed as ``covrl.<folder>`` (pyproject.toml's package-dir).
+INSTALLED_FOLDERS = ("rules", "protocol", "sim_server", "agents", "evaluation", "trainer", "benchmarks")
 
 
 class Import(NamedTuple):
     """One import statement's target, as a module path, and where it is."""
 
-    source: str  # importing module, e.g. "trainer.train"
-    target: str  # imported module, e.g. "agents.checkpoints"
+    source: str  # importing module, by folder, e.g. "trainer.train"
+    target: str  # imported module, by folder, e.g. "agents.checkpoints" for covrl.agents.checkpoints
     file: str  # path relative to the root
     line: int
 
@@ -65,13 +72,13 @@ def imports_of(path: Path, root: Path) -> list[Import]:
     found = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            targets = [alias.name for alias in node.names]
+            targets = [folder_of(alias.name) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")[: len(package.split(".")) - node.level + 1]
                 module = ".".join(base + ([node.module] if node.module else []))
             else:
-                module = node.module or ""
+                module = folder_of(node.module or "")
             # ``from a import b`` imports the module a.b when there is one, else a name of a.
             targets = [_submodule(root, module, alias.name) for alias in node.names]
         else:
@@ -79,6 +86,17 @@ def imports_of(path: Path, root: Path) -> list[Import]:
         relative = str(path.relative_to(root))
         found.extend(Import(source, target, relative, node.lineno) for target in targets)
     return found
+
+
+def folder_of(module: str) -> str:
+    """``covrl.trainer.train`` -> ``trainer.train`` (the installed name -> the repository's folder).
+
+    ``covrl`` and ``covrl.cli`` stay as they are: ``covrl`` is a folder of its own.
+    """
+    head, _, rest = module.partition(".")
+    if head == "covrl" and rest.partition(".")[0] in INSTALLED_FOLDERS:
+        return rest
+    return module
 
 
 def _submodule(root: Path, module: str, name: str) -> str:
@@ -223,3 +241,33 @@ def test_the_checks_name_a_forbidden_import_and_a_cycle(tmp_path):
     for i in found:
         edges[i.source].add(i.target)
     assert cycles(edges) == [["rules.grid"], ["sim_server.physics", "sim_server.world"]]
+
+
+def bare_imports(path: Path, root: Path) -> list[str]:
+    """The imports in ``path`` of a folder by its bare name (``from trainer import x``), one line each."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    lines = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and not node.level:
+            names = [node.module or ""]
+        else:
+            continue
+        for name in names:
+            if name.partition(".")[0] in INSTALLED_FOLDERS:
+                lines.append(f"{path.relative_to(root)}:{node.lineno}: imports {name}; write covrl.{name}")
+    return lines
+
+
+def test_the_code_imports_the_folders_through_covrl():
+    """Everything, the tests and experiments included, imports ``covrl.trainer``, never ``trainer``."""
+    sources = [p for folder in [*ALLOWED, "tests", "examples"] for p in sorted((ROOT / folder).rglob("*.py"))]
+    assert len(sources) > 100
+    bad = [line for path in sources for line in bare_imports(path, ROOT)]
+    assert not bad, "imports that work only from the repository's root, never in an install:\n" + "\n".join(bad)
+
+
+def test_a_bare_import_is_named(tmp_path):
+    (tmp_path / "tool.py").write_text("import numpy\nfrom covrl.trainer import train\n\n\ndef f():\n    import trainer.train\n")
+    assert bare_imports(tmp_path / "tool.py", tmp_path) == ["tool.py:6: imports trainer.train; write covrl.trainer.train"]

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from rules.scenarios import (
+from covrl.rules.scenarios import (
     Scenario,
     coverable_mask,
     has_free_neighbour,

@@ -8,11 +8,11 @@ import sys
 import numpy as np
 import pytest
 
-from agents.local_window import BLOCK, COARSE, FINE, LOCAL_SIZE, QUANTUM, frontier_distance, local_window
+from covrl.agents.local_window import BLOCK, COARSE, FINE, LOCAL_SIZE, QUANTUM, frontier_distance, local_window
 from conftest import REPO_ROOT
-from agents.checkpoints import read_settings
-from agents.memory import RobotMemory
-from sim_server.in_process import InProcessSession
+from covrl.agents.checkpoints import read_settings
+from covrl.agents.memory import RobotMemory
+from covrl.sim_server.in_process import InProcessSession
 
 FINE_CELLS, COARSE_CELLS = FINE * FINE, COARSE * COARSE
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 from sb3_contrib import MaskablePPO
 
-from agents.batch import PolicyAgent
-from agents.checkpoints import algorithm_class
-from evaluation.runner import run_episodes
-from protocol.client import SimClient
-from rules.scenarios import random_layout
-from trainer import RemoteCoverageEnv, RemoteVecEnv
-from trainer.hyperparams import default_hyperparams
+from covrl.agents.batch import PolicyAgent
+from covrl.agents.checkpoints import algorithm_class
+from covrl.evaluation.runner import run_episodes
+from covrl.protocol.client import SimClient
+from covrl.rules.scenarios import random_layout
+from covrl.trainer import RemoteCoverageEnv, RemoteVecEnv
+from covrl.trainer.hyperparams import default_hyperparams
 
 # The robot starts at (4, 4) with obstacles east and south of it.
 BOXED = {"width": 9, "height": 9, "start": [4, 4], "obstacles": [[5, 4], [4, 3]]}

@@ -1,7 +1,7 @@
 """The robot's memory on the agent's side is the simulator's, step by step.
 
 covrl's simulator still offers the ``egocentric`` preset and the ``action_mask`` infos; the
-trainer computes both itself from the ``paper`` observation (:mod:`agents.memory`). These tests
+trainer computes both itself from the ``paper`` observation (:mod:`covrl.agents.memory`). These tests
 step covrl's simulator twice on the same layouts, once on each side, and require identical
 planes and masks at every step, on many random layouts (0..10 obstacles), across autoresets,
 for both coverage rules, on grids that are not square; in this process (many layouts, fast),
@@ -13,15 +13,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.bitgrid import bit_grid
-from agents.memory import RobotMemory
-from agents.planners import FrontierPlanner
-from agents.robot_map import RobotMap
-from rules.observation import egocentric_memory
-from sim_server.in_process import InProcessClient, InProcessSession
-from trainer import RemoteCoverageEnv, RemoteVecEnv
-from trainer.memory import RobotMemoryEnv, simulator_settings
-from trainer.vec_env import RobotMemoryVecEnv
+from covrl.agents.bitgrid import bit_grid
+from covrl.agents.memory import RobotMemory
+from covrl.agents.planners import FrontierPlanner
+from covrl.agents.robot_map import RobotMap
+from covrl.rules.observation import egocentric_memory
+from covrl.sim_server.in_process import InProcessClient, InProcessSession
+from covrl.trainer import RemoteCoverageEnv, RemoteVecEnv
+from covrl.trainer.memory import RobotMemoryEnv, simulator_settings
+from covrl.trainer.vec_env import RobotMemoryVecEnv
 
 
 def _actions(rng: np.random.Generator, masks: np.ndarray, blind: float) -> np.ndarray:

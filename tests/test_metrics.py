@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from evaluation.episodes import Episode
-from evaluation.metrics import episode_metrics, paper_redundancy, redundancy_rate, revisits, summarize
-from rules.bounds import lower_bound
-from rules.scenarios import Scenario
+from covrl.evaluation.episodes import Episode
+from covrl.evaluation.metrics import episode_metrics, paper_redundancy, redundancy_rate, revisits, summarize
+from covrl.rules.bounds import lower_bound
+from covrl.rules.scenarios import Scenario
 
 OPEN = Scenario(9, 9, (4, 4), ())
 

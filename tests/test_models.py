@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 
 from conftest import REPO_ROOT
-from agents.batch import make_agent
-from evaluation.evaluate_cmd import load_model_agent
-from evaluation.runner import evaluate
-from rules.scenarios import read_scenarios
-from sim_server.in_process import InProcessSession
+from covrl.agents.batch import make_agent
+from covrl.evaluation.evaluate_cmd import load_model_agent
+from covrl.evaluation.runner import evaluate
+from covrl.rules.scenarios import read_scenarios
+from covrl.sim_server.in_process import InProcessSession
 
 MODELS = sorted((REPO_ROOT / "models").glob("*.zip"))
 

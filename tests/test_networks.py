@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from agents.bitgrid import bit_grid
-from agents.planners import cell_preferences, nearest_target
-from agents.robot_map import RobotMap
-from agents.spaces import to_gym_space
-from rules.observation import egocentric_memory
-from sim_server.in_process import InProcessSession
-from trainer.hyperparams import HyperparamError, model_kwargs, resolve_hyperparams
-from trainer.networks import FrontierDistance
+from covrl.agents.bitgrid import bit_grid
+from covrl.agents.planners import cell_preferences, nearest_target
+from covrl.agents.robot_map import RobotMap
+from covrl.agents.spaces import to_gym_space
+from covrl.rules.observation import egocentric_memory
+from covrl.sim_server.in_process import InProcessSession
+from covrl.trainer.hyperparams import HyperparamError, model_kwargs, resolve_hyperparams
+from covrl.trainer.networks import FrontierDistance
 
 
 def test_frontier_distance_at_the_robot_and_its_neighbours_is_the_planners_search_distance():

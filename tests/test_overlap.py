@@ -16,12 +16,12 @@ from sb3_contrib import MaskablePPO
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.callbacks import BaseCallback
 
-from protocol.client import SimClient
-from sim_server.in_process import InProcessClient
-from trainer.eager_vec_env import EagerRemoteVecEnv, sends_on_step_async
-from trainer.grouped_vec_env import GroupedVecEnv, split_groups
-from trainer.overlap import OverlappedRollouts, can_overlap, overlap_groups, overlapped_class
-from trainer.vec_env import RemoteVecEnv
+from covrl.protocol.client import SimClient
+from covrl.sim_server.in_process import InProcessClient
+from covrl.trainer.eager_vec_env import EagerRemoteVecEnv, sends_on_step_async
+from covrl.trainer.grouped_vec_env import GroupedVecEnv, split_groups
+from covrl.trainer.overlap import OverlappedRollouts, can_overlap, overlap_groups, overlapped_class
+from covrl.trainer.vec_env import RemoteVecEnv
 
 BUFFER_FIELDS = ("observations", "actions", "rewards", "episode_starts", "values", "log_probs", "returns", "advantages")
 
@@ -205,7 +205,7 @@ def test_sessions_of_one_client_take_their_first_steps_at_once(sim_server):
 
 def test_covrl_train_overlaps_by_default_and_not_with_no_overlap(tmp_path, sim_server):
     from covrl.cli import build_parser
-    from trainer.train import run_training
+    from covrl.trainer.train import run_training
 
     parser = build_parser()
     assert parser.parse_args(["train", "--algo", "ppo"]).overlap is True

@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.batch import PlannerAgent, make_agent
-from evaluation.runner import evaluate
-from protocol.client import SimClient
-from rules.scenarios import Scenario, is_completable, random_layout, read_scenarios
-from sim_server.in_process import InProcessSession
+from covrl.agents.batch import PlannerAgent, make_agent
+from covrl.evaluation.runner import evaluate
+from covrl.protocol.client import SimClient
+from covrl.rules.scenarios import Scenario, is_completable, random_layout, read_scenarios
+from covrl.sim_server.in_process import InProcessSession
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 # Mean steps the rollout planner must stay under on each set (it measures 26.02, 28.96, 32.60).

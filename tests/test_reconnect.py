@@ -11,7 +11,7 @@ import time
 
 from test_train_cli import assert_one_line_error, start_covrl_train, wait_for_file
 
-from agents.checkpoints import read_settings
+from covrl.agents.checkpoints import read_settings
 
 
 def _collect(stream, lines: list[str], seen: dict[str, float]) -> None:

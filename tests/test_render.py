@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from agents.batch import make_agent
+from covrl.agents.batch import make_agent
 from covrl.cli import main
-from evaluation.episodes import write_trajectories
-from evaluation.render import COLOURS, GAP, frame_size, snapshot_steps
-from evaluation.runner import evaluate
-from rules.scenarios import Scenario, write_scenarios
-from sim_server.in_process import InProcessSession
+from covrl.evaluation.episodes import write_trajectories
+from covrl.evaluation.render import COLOURS, GAP, frame_size, snapshot_steps
+from covrl.evaluation.runner import evaluate
+from covrl.rules.scenarios import Scenario, write_scenarios
+from covrl.sim_server.in_process import InProcessSession
 
 CELL = 20
 

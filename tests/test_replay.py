@@ -7,11 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from evaluation.episodes import Episode, read_trajectories, write_trajectories
-from evaluation.replay import replay
-from rules.scenarios import Scenario, random_layout
-from sim_server.settings import WorldSettings
-from sim_server.world import CoverageWorld
+from covrl.evaluation.episodes import Episode, read_trajectories, write_trajectories
+from covrl.evaluation.replay import replay
+from covrl.rules.scenarios import Scenario, random_layout
+from covrl.sim_server.settings import WorldSettings
+from covrl.sim_server.world import CoverageWorld
 
 EAST, WEST, NORTH, SOUTH = 0, 1, 2, 3
 

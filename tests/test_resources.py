@@ -17,8 +17,8 @@ from typing import Any
 import pytest
 
 from conftest import RawClient, SimProcess
-from protocol.keys import rpc_key
-from protocol.transport import make_config
+from covrl.protocol.keys import rpc_key
+from covrl.protocol.transport import make_config
 
 MB = 1024 * 1024
 RSS_TARGET = 2000 * MB

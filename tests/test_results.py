@@ -6,8 +6,8 @@ import shutil
 import subprocess
 import sys
 
-from rules.scenarios import read_scenarios, write_scenarios
-from evaluation.paper import TABLE_SETS, TRAINING_TITLES
+from covrl.rules.scenarios import read_scenarios, write_scenarios
+from covrl.evaluation.paper import TABLE_SETS, TRAINING_TITLES
 
 from conftest import REPO_ROOT
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocol.errors import ProtocolError
-from rules.episode import episode_cap
-from rules.rays import RAY_NAMES
-from sim_server.settings import WorldSettings
-from sim_server.world import CoverageWorld
+from covrl.protocol.errors import ProtocolError
+from covrl.rules.episode import episode_cap
+from covrl.rules.rays import RAY_NAMES
+from covrl.sim_server.settings import WorldSettings
+from covrl.sim_server.world import CoverageWorld
 
 EAST, WEST, NORTH, SOUTH = 0, 1, 2, 3
 
@@ -234,9 +234,9 @@ def test_egocentric_observation_is_centred_on_the_robot():
 def test_pymunk_rays_and_sweeps_agree_with_the_layout_everywhere():
     """Every ray reading and every blocked move, on every cell of many random layouts, in one
     space whose discs each new layout moves (more obstacles than before, fewer, none)."""
-    from rules.rays import RAY_DIRECTIONS
-    from rules.scenarios import random_layout
-    from sim_server.physics import CellPhysics
+    from covrl.rules.rays import RAY_DIRECTIONS
+    from covrl.rules.scenarios import random_layout
+    from covrl.sim_server.physics import CellPhysics
 
     rng = np.random.default_rng(5)
     physics = CellPhysics(9, 9)

@@ -38,11 +38,11 @@ from deploy_helpers import (  # noqa: F401  (fixtures)
     wait_until,
     zenoh_config_file,
 )
-from protocol.client import SimClient, discover_simulators
-from protocol.codec import encode
-from protocol.errors import ProtocolError, SimulatorUnreachable
-from protocol.keys import rpc_queryable, sim_token
-from protocol.transport import open_zenoh
+from covrl.protocol.client import SimClient, discover_simulators
+from covrl.protocol.codec import encode
+from covrl.protocol.errors import ProtocolError, SimulatorUnreachable
+from covrl.protocol.keys import rpc_queryable, sim_token
+from covrl.protocol.transport import open_zenoh
 
 # How long a rogue's declarations are given to spread through Zenoh before they are judged.
 DECLARATION_SPREAD = 2.0
@@ -262,8 +262,8 @@ def test_a_stream_listener_cannot_take_over_a_session(two_clients):
     """Protocol 1.2: frames are published under a separate stream id, never the session id, so
     what anyone can learn (stream keys and frames on stream/*, client ids from status) gets
     nowhere."""
-    from protocol.codec import decode
-    from protocol.keys import stream_all
+    from covrl.protocol.codec import decode
+    from covrl.protocol.keys import stream_all
 
     alice, bob = two_clients
     victim = alice.create()
@@ -452,7 +452,7 @@ def test_an_impostor_answering_hello_is_refused(sim_server):
 def test_streams_still_reach_watchers_through_the_secure_router(secure_router, tls_material: Path):
     """Access control lets the simulator see a watcher (its publisher only publishes while one
     matches) and lets the frames through to a trainer."""
-    from protocol.keys import stream_key
+    from covrl.protocol.keys import stream_key
 
     endpoint, sim_id, tmp = secure_router
     config = client_config(tmp, tls_material, endpoint, "watcher")

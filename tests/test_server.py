@@ -1,4 +1,4 @@
-"""The simulator server as a black box: a real ``python -m sim_server serve`` over loopback Zenoh.
+"""The simulator server as a black box: a real ``python -m covrl.sim_server serve`` over loopback Zenoh.
 
 Every error code a client can provoke, the server still serving after each, session ownership,
 freeing the sessions of a client that went away, the step stream, and clean shutdown on signals.
@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT, RawClient, SimProcess, free_port, wait_for_simulator
-from protocol.codec import decode
-from protocol.keys import stream_all, stream_key
-from protocol.version import PROTOCOL_VERSION
+from covrl.protocol.codec import decode
+from covrl.protocol.keys import stream_all, stream_key
+from covrl.protocol.version import PROTOCOL_VERSION
 
 POLL_TIMEOUT = 20.0  # seconds to wait for something asynchronous (liveliness, matching)
 
@@ -433,7 +433,7 @@ def test_signal_shuts_down_cleanly(start_sim_server: Callable[..., SimProcess], 
 def test_default_id_is_sim_and_8_hex(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     process = subprocess.Popen(
-        [sys.executable, "-m", "sim_server", "serve", "--listen", endpoint],
+        [sys.executable, "-m", "covrl.sim_server", "serve", "--listen", endpoint],
         cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
     )
     try:

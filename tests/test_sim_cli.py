@@ -12,13 +12,13 @@ from pathlib import Path
 from typing import Callable
 
 from conftest import REPO_ROOT, RawClient, SimProcess, free_port, unique_id
-from rules.scenarios import Scenario, coverable_mask, read_scenarios
+from covrl.rules.scenarios import Scenario, coverable_mask, read_scenarios
 
 
 def run_module(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    """Run ``python -m sim_server ARGS`` to completion."""
+    """Run ``python -m covrl.sim_server ARGS`` to completion."""
     return subprocess.run(
-        [sys.executable, "-m", "sim_server", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "covrl.sim_server", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout
     )
 
 
@@ -68,7 +68,7 @@ def test_list_without_simulators_says_how_to_start_one():
 def test_router_relays_between_a_simulator_and_a_client():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen(
-        [sys.executable, "-m", "sim_server", "router", "--listen", endpoint],
+        [sys.executable, "-m", "covrl.sim_server", "router", "--listen", endpoint],
         cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     lines: queue.Queue[str] = queue.Queue()

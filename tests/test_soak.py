@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from conftest import REPO_ROOT, SimProcess
-from protocol.client import RemoteSession, SimClient
+from covrl.protocol.client import RemoteSession, SimClient
 
 NUM_ENVS = 16
 UNLOADED_SECONDS = 3.0

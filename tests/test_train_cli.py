@@ -18,10 +18,10 @@ import zenoh
 
 from conftest import REPO_ROOT, free_port, unique_id
 from deploy_helpers import DEPLOY_ZENOH, covrl_process, start_router, start_sim  # noqa: F401  (fixture)
-from agents.checkpoints import load_policy, read_settings
-from protocol.codec import encode
-from protocol.keys import rpc_queryable, sim_token
-from protocol.transport import open_zenoh
+from covrl.agents.checkpoints import load_policy, read_settings
+from covrl.protocol.codec import encode
+from covrl.protocol.keys import rpc_queryable, sim_token
+from covrl.protocol.transport import open_zenoh
 
 TRAIN = [sys.executable, "-m", "covrl", "train"]
 RUN_TIMEOUT = 120

@@ -14,13 +14,14 @@ from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-from agents.checkpoints import load_policy, read_settings, save_checkpoint
-from evaluation.paper import steps_label
-from protocol.client import SimClient
-from trainer import RemoteCoverageEnv, RemoteVecEnv
-from trainer.callbacks import CoverageStatsCallback, MilestoneCheckpointCallback, paper_milestones
-from trainer.hyperparams import HyperparamError, default_hyperparams, parse_value, resolve_hyperparams
-from trainer.vec_env import split_envs
+from covrl.agents.checkpoints import load_policy, read_settings, save_checkpoint
+from covrl.evaluation.paper import steps_label
+from covrl.protocol.client import SimClient
+from covrl.trainer import RemoteCoverageEnv, RemoteVecEnv
+from covrl.trainer.callbacks import CoverageStatsCallback, MilestoneCheckpointCallback, paper_milestones
+from covrl.trainer.hyperparams import HyperparamError, default_hyperparams, parse_value, resolve_hyperparams
+from covrl.trainer.train import resumed_seed
+from covrl.trainer.vec_env import split_envs
 
 
 # --- RemoteCoverageEnv -------------------------------------------------------------------
@@ -272,3 +273,10 @@ def test_checkpoint_carries_settings_and_rebuilds_its_env(sim_server, tmp_path):
         assert len(info["scenario"]["obstacles"]) == 3
         action, _ = loaded.predict(obs, deterministic=True)
         assert env.action_space.contains(int(action))
+
+
+def test_a_resumed_run_keeps_its_seed_also_from_an_older_checkpoint():
+    assert resumed_seed({"seed": 1, "env": {"seed": 1}}, None) == 1
+    assert resumed_seed({"seed": None, "env": {"seed": 0}}, None) == 0  # written before the top-level seed was kept
+    assert resumed_seed({"seed": None, "env": {"seed": None}}, None) is None  # a run with random seeds stays so
+    assert resumed_seed({"seed": 1, "env": {"seed": 1}}, 7) == 7  # --seed on the resume wins

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluation.watch import format_frame, pick_row
-from protocol.client import SimClient
-from sim_server.settings import WorldSettings
-from sim_server.world import CoverageWorld
+from covrl.evaluation.watch import format_frame, pick_row
+from covrl.protocol.client import SimClient
+from covrl.sim_server.settings import WorldSettings
+from covrl.sim_server.world import CoverageWorld
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 

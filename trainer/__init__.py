@@ -4,7 +4,7 @@
 environments, ``gymnasium.vector.VectorEnv``) and ``RemoteVecEnv`` (N environments, SB3
 ``VecEnv``) talk to a covrl simulator over Zenoh. They are imported on first use, so that
 ``covrl`` commands that never train do not load torch. Importing the package registers the
-Gymnasium id ``covrl/Coverage-v0`` (:mod:`trainer.registration`) when gymnasium is installed.
+Gymnasium id ``covrl/Coverage-v0`` (:mod:`covrl.trainer.registration`) when gymnasium is installed.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from typing import Any
 __all__ = ["CoverageVectorEnv", "RemoteCoverageEnv", "RemoteVecEnv", "ENV_ID"]
 
 try:
-    from trainer.registration import ENV_ID, register_envs
+    from covrl.trainer.registration import ENV_ID, register_envs
 except ModuleNotFoundError as exc:  # gymnasium is in the "train" extra
     if exc.name != "gymnasium":
         raise
@@ -24,15 +24,15 @@ else:
 
 def __getattr__(name: str) -> Any:
     if name == "RemoteCoverageEnv":
-        from trainer.remote_env import RemoteCoverageEnv
+        from covrl.trainer.remote_env import RemoteCoverageEnv
 
         return RemoteCoverageEnv
     if name == "CoverageVectorEnv":
-        from trainer.gym_vector import CoverageVectorEnv
+        from covrl.trainer.gym_vector import CoverageVectorEnv
 
         return CoverageVectorEnv
     if name == "RemoteVecEnv":
-        from trainer.vec_env import RemoteVecEnv
+        from covrl.trainer.vec_env import RemoteVecEnv
 
         return RemoteVecEnv
-    raise AttributeError(f"module 'trainer' has no attribute {name!r}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,9 +1,9 @@
-"""``python -m trainer ...`` is ``covrl train ...``."""
+"""``python -m covrl.trainer ...`` is ``covrl train ...``."""
 
 import argparse
 import sys
 
-from trainer.cli import register
+from covrl.trainer.cli import register
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -12,7 +12,7 @@ def main(argv: list[str] | None = None) -> int:
 
     :return: the exit code.
     """
-    parser = argparse.ArgumentParser(prog="python -m trainer")
+    parser = argparse.ArgumentParser(prog="python -m covrl.trainer")
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["train", *(sys.argv[1:] if argv is None else argv)])
     return int(args.func(args))

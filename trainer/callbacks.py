@@ -1,7 +1,7 @@
 """SB3 callbacks of ``covrl train``: checkpoints, coverage statistics, progress, periodic evaluation.
 
 SB3 itself logs ``rollout/ep_rew_mean`` and ``rollout/ep_len_mean`` from the ``episode``
-infos of :class:`trainer.vec_env.RemoteVecEnv`; :class:`CoverageStatsCallback` adds
+infos of :class:`covrl.trainer.vec_env.RemoteVecEnv`; :class:`CoverageStatsCallback` adds
 ``coverage/success_rate`` and ``coverage/coverage_rate``; :class:`PeriodicEvaluationCallback`
 adds ``eval/*`` and keeps the best model, like SB3's ``EvalCallback`` (on a fixed scenario file).
 """
@@ -18,7 +18,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm import tqdm
 
-from evaluation.paper import steps_label
+from covrl.evaluation.paper import steps_label
 
 
 def paper_milestones(obstacles: int | list[int]) -> list[int]:
@@ -182,7 +182,7 @@ class PeriodicEvaluationCallback(BaseCallback):
     Evaluate the policy every ``every`` steps and keep the best model, like SB3's ``EvalCallback``.
 
     ``evaluate(model)`` plays the fixed evaluation scenarios once each (see
-    :func:`trainer.periodic_eval.scenario_evaluator`) and returns their summary; the callback
+    :func:`covrl.trainer.periodic_eval.scenario_evaluator`) and returns their summary; the callback
     logs ``eval/success_rate`` (%), ``eval/mean_steps`` and ``eval/coverage`` (%), and saves the
     model with ``save_best()`` whenever it beats the best so far: more successes, or as many in
     fewer steps on average.

@@ -1,4 +1,4 @@
-"""``covrl train``: the command line of :func:`trainer.train.run_training`.
+"""``covrl train``: the command line of :func:`covrl.trainer.train.run_training`.
 
 Errors a user can act on (no simulator, protocol version mismatch, simulator lost mid-run,
 invalid arguments) are printed as one line without a traceback, with exit code 2; Ctrl-C
@@ -193,7 +193,7 @@ def imitate_main(args: argparse.Namespace) -> int:
     :return: the exit code: 0 done, 2 an error the user can act on, 130 interrupted (the policy
         fitted so far is saved).
     """
-    from trainer.imitation import run_imitation
+    from covrl.trainer.imitation import run_imitation
 
     signal.signal(signal.SIGTERM, _interrupt)
     faulthandler.register(signal.SIGUSR1, all_threads=True)
@@ -232,10 +232,10 @@ def _exit_code(command: str, run: Callable[[], object]) -> int:
 
     :return: 0 done, 2 an error the user can act on, 130 interrupted.
     """
-    from protocol.errors import ProtocolError
-    from trainer.hyperparams import HyperparamError
-    from protocol.local import SimulatorStartError
-    from trainer.train import TrainingStopped, UsageError
+    from covrl.protocol.errors import ProtocolError
+    from covrl.trainer.hyperparams import HyperparamError
+    from covrl.protocol.local import SimulatorStartError
+    from covrl.trainer.train import TrainingStopped, UsageError
 
     try:
         run()
@@ -262,7 +262,7 @@ def main(args: argparse.Namespace) -> int:
     :return: the exit code: 0 done, 2 an error the user can act on, 130 interrupted.
     """
     # Imported here so that `covrl --help` and the simulator commands do not load torch.
-    from trainer.train import run_training
+    from covrl.trainer.train import run_training
 
     # `kill` / `docker stop` (SIGTERM) stop training like Ctrl-C: checkpoint, resume command.
     signal.signal(signal.SIGTERM, _interrupt)

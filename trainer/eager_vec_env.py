@@ -1,11 +1,11 @@
 """A RemoteVecEnv that sends its step requests in ``step_async`` and only waits in ``step_wait``.
 
 SB3's ``VecEnv`` splits a step into ``step_async(actions)`` and ``step_wait()``;
-:class:`~trainer.vec_env.RemoteVecEnv` sends its requests in ``step_wait``, so a caller cannot
+:class:`~covrl.trainer.vec_env.RemoteVecEnv` sends its requests in ``step_wait``, so a caller cannot
 work while the simulator steps. :class:`EagerRemoteVecEnv` sends them as soon as the actions
-are known (:meth:`protocol.client.RemoteSession.step_send`, one per session) and reads the
+are known (:meth:`covrl.protocol.client.RemoteSession.step_send`, one per session) and reads the
 replies in ``step_wait``, in the calling thread: no thread hand-over, no extra wake-up. The
-reply processing is RemoteVecEnv's own. :class:`~trainer.grouped_vec_env.GroupedVecEnv` steps
+reply processing is RemoteVecEnv's own. :class:`~covrl.trainer.grouped_vec_env.GroupedVecEnv` steps
 such groups without threads (see :func:`sends_on_step_async`).
 """
 
@@ -16,8 +16,8 @@ from typing import Any, Callable
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvObs, VecEnvWrapper
 
-from protocol.client import PendingReply, RemoteSession
-from trainer.vec_env import RemoteVecEnv
+from covrl.protocol.client import PendingReply, RemoteSession
+from covrl.trainer.vec_env import RemoteVecEnv
 
 
 def sends_on_step_async(env: VecEnv) -> bool:
@@ -29,9 +29,9 @@ def sends_on_step_async(env: VecEnv) -> bool:
 
 class EagerRemoteVecEnv(RemoteVecEnv):
     """
-    :class:`~trainer.vec_env.RemoteVecEnv` (same parameters) whose ``step_async`` sends the
+    :class:`~covrl.trainer.vec_env.RemoteVecEnv` (same parameters) whose ``step_async`` sends the
     step requests; ``step_wait`` waits for the replies. Needs sessions of a
-    :class:`~protocol.client.SimClient` (``step_send``).
+    :class:`~covrl.protocol.client.SimClient` (``step_send``).
 
     :raises TypeError: when a session cannot send a step without waiting (an in-process one).
     """

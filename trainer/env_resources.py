@@ -1,7 +1,7 @@
 """What a gymnasium environment holds on a simulator, freed on ``close()`` or when it is collected.
 
 An environment may start a local simulator process (no endpoint given, as ``covrl train``
-does), open a :class:`~protocol.client.SimClient` and open sessions on it. They are kept in an
+does), open a :class:`~covrl.protocol.client.SimClient` and open sessions on it. They are kept in an
 :class:`EnvResources` that is released once: by ``close()``, or by a ``weakref.finalize``
 when the environment is garbage-collected without ``close()`` (a notebook that rebinds ``env``
 sixty-five times would otherwise fill the simulator's session table). Whatever is still open
@@ -16,9 +16,9 @@ import threading
 import weakref
 from typing import Any, Callable
 
-from protocol.client import SimClient
-from protocol.errors import ProtocolError
-from protocol.local import LocalSimulator
+from covrl.protocol.client import SimClient
+from covrl.protocol.errors import ProtocolError
+from covrl.protocol.local import LocalSimulator
 
 
 # The finalisers of the resources not released yet, run at interpreter exit.

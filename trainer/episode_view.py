@@ -2,7 +2,7 @@
 
 The environment knows the layout of its episode (the ``scenario`` of its reset) and the moves
 it sent; the coverage is recomputed from them with the rules of PROTOCOL.md 7
-(:mod:`evaluation.replay`) and drawn like covrl's GIFs (:func:`evaluation.render.draw_frame`).
+(:mod:`covrl.evaluation.replay`) and drawn like covrl's GIFs (:func:`covrl.evaluation.render.draw_frame`).
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.render import draw_frame
-from evaluation.replay import Replay, replay
-from rules.scenarios import Scenario
+from covrl.evaluation.render import draw_frame
+from covrl.evaluation.replay import Replay, replay
+from covrl.rules.scenarios import Scenario
 
 RENDER_MODES = ("rgb_array", "ansi")
 # Text cells, north row first: robot, start, obstacle, covered free cell, uncovered free cell.

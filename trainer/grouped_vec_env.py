@@ -2,14 +2,14 @@
 
 :class:`GroupedVecEnv` is an SB3 ``VecEnv`` whose environments are the concatenation of its
 groups' (group 0's first). Stepped as a whole it steps every group at once, like a
-:class:`~trainer.vec_env.RemoteVecEnv` over several sessions. It also lets a caller step one
+:class:`~covrl.trainer.vec_env.RemoteVecEnv` over several sessions. It also lets a caller step one
 group while it works on another: :meth:`GroupedVecEnv.step_group_async` sends a group's
 actions and returns at once (a group that sends its requests in ``step_async``, an
-:class:`~trainer.eager_vec_env.EagerRemoteVecEnv`, is simply told its actions; any other runs
+:class:`~covrl.trainer.eager_vec_env.EagerRemoteVecEnv`, is simply told its actions; any other runs
 its ``step_wait`` on a thread of its own, where a remote group blocks on its Zenoh reply with
 the GIL released), and
 :meth:`GroupedVecEnv.step_group_wait` collects the result. That is what the overlapped rollout
-collector of :mod:`trainer.overlap` needs: the simulator steps one group while the policy
+collector of :mod:`covrl.trainer.overlap` needs: the simulator steps one group while the policy
 computes the actions of the other.
 
 :func:`split_groups` builds the groups from a factory, e.g. one ``RemoteVecEnv`` (one session
@@ -25,8 +25,8 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
-from trainer.eager_vec_env import sends_on_step_async
-from trainer.vec_env import split_envs
+from covrl.trainer.eager_vec_env import sends_on_step_async
+from covrl.trainer.vec_env import split_envs
 
 
 def split_groups(n_envs: int, n_groups: int, make_group: Callable[[int, int], VecEnv]) -> GroupedVecEnv:

@@ -1,10 +1,10 @@
 """N coverage environments as a ``gymnasium.vector.VectorEnv``, stepped in batched requests.
 
 ``gymnasium.make_vec("covrl/Coverage-v0", num_envs=N)`` builds this class (the id's
-``vector_entry_point``, :mod:`trainer.registration`) instead of a ``SyncVectorEnv`` of N
+``vector_entry_point``, :mod:`covrl.trainer.registration`) instead of a ``SyncVectorEnv`` of N
 single environments, which would send N requests per step. Each simulator holds one
 autoresetting session of its share of the environments (the sessions of
-:class:`trainer.vec_env.RemoteVecEnv`), so one ``step`` is one request per simulator.
+:class:`covrl.trainer.vec_env.RemoteVecEnv`), so one ``step`` is one request per simulator.
 
 The simulator resets an ended environment in the same step, so the autoreset mode is
 gymnasium's ``SAME_STEP``: the observation returned for an environment whose episode ended is
@@ -23,11 +23,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
-from protocol.client import SimClient
-from trainer.env_resources import EnvResources
-from trainer.remote_env import Obstacles
-from trainer.vec_env import RemoteVecEnv
+from covrl.agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
+from covrl.protocol.client import SimClient
+from covrl.trainer.env_resources import EnvResources
+from covrl.trainer.remote_env import Obstacles
+from covrl.trainer.vec_env import RemoteVecEnv
 
 # Per-environment info of every step, as the simulator sends it (batched arrays).
 STEP_INFO_KEYS = ("position", "covered", "collided", "action_mask")
@@ -61,11 +61,11 @@ class CoverageVectorEnv(VectorEnv):
     :param scenarios: explicit Scenario maps (they set the grid size); environment ``g``
         starts with scenario ``g`` (wrapping).
     :param observation: observation preset name; ``egocentric`` and ``local`` are computed here,
-        by the robots' memories (:class:`agents.memory.RobotMemory`), from the simulator's paper
+        by the robots' memories (:class:`covrl.agents.memory.RobotMemory`), from the simulator's paper
         observation, so that any simulator with the paper's sensors serves them.
     :param reward: reward preset name.
     :param max_steps: episode cap; reaching it truncates the episode (default: the grid's,
-        :func:`rules.episode.episode_cap`: 500 on 9 x 9).
+        :func:`covrl.rules.episode.episode_cap`: 500 on 9 x 9).
     :param sim_id: the simulator to use with ``connect`` (default: the first one found).
     :param client: one open client to use (left open by :meth:`close`).
     :param clients: several open clients, one per simulator, to split the environments over.

@@ -15,7 +15,7 @@ from typing import Any
 
 import yaml
 
-from agents.checkpoints import algorithm_class
+from covrl.agents.checkpoints import algorithm_class
 
 # MLP with two hidden layers of 64 for both the actor and the critic (separate networks).
 PAPER_POLICY_KWARGS: dict[str, Any] = {"net_arch": {"pi": [64, 64], "vf": [64, 64]}}
@@ -198,13 +198,13 @@ def model_kwargs(hyperparams: dict[str, Any]) -> dict[str, Any]:
     """
     The SB3 constructor's keyword arguments for ``hyperparams``: a copy, with a feature
     extractor given by name (``policy_kwargs: {features_extractor_class: frontier_distance}``,
-    see :data:`trainer.networks.FEATURES_EXTRACTORS`) replaced by its class, and SB3's default
+    see :data:`covrl.trainer.networks.FEATURES_EXTRACTORS`) replaced by its class, and SB3's default
     Adam optimizer asked for its fused kernel (``optimizer_kwargs: {fused: false}`` turns it off;
     the updates are the same within float rounding).
 
     :raises HyperparamError: for a name that is not one of them.
     """
-    from trainer.networks import FEATURES_EXTRACTORS
+    from covrl.trainer.networks import FEATURES_EXTRACTORS
 
     kwargs = copy.deepcopy(hyperparams)  # SB3 writes into policy_kwargs; the settings stay JSON
     policy_kwargs = kwargs.setdefault("policy_kwargs", {}) or {}

@@ -2,11 +2,11 @@
 
 The student is the very policy ``covrl train --algo maskable_ppo`` trains (SB3's
 ``MaskablePPO`` with its ``MlpPolicy``), on the ``egocentric`` observation, stepping remote
-simulators through :class:`~trainer.vec_env.RemoteVecEnv` like any training run (the simulators
-give the paper's observation; the robot's memory, :mod:`agents.memory`, adds the rest). The teacher
-is the project's ``rollout`` planner (:class:`agents.planners.RolloutPlanner`), and it sees
+simulators through :class:`~covrl.trainer.vec_env.RemoteVecEnv` like any training run (the simulators
+give the paper's observation; the robot's memory, :mod:`covrl.agents.memory`, adds the rest). The teacher
+is the project's ``rollout`` planner (:class:`covrl.agents.planners.RolloutPlanner`), and it sees
 exactly what the student sees: its map is read back out of the student's observation
-(:func:`rules.observation.egocentric_memory`), so the student can, in principle, imitate
+(:func:`covrl.rules.observation.egocentric_memory`), so the student can, in principle, imitate
 it perfectly and the result stays map-less.
 
 DAgger (Ross et al., 2011), one round after another:
@@ -39,18 +39,18 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from agents.bitgrid import bit_grid
-from agents.checkpoints import algorithm_class, read_settings, save_checkpoint
-from agents.local_window import QUANTUM
-from agents.planners import RolloutPlanner
-from agents.robot_map import RobotMap
-from protocol.errors import ProtocolError
-from protocol.version import PROTOCOL_VERSION
-from rules.files import write_atomic
-from rules.observation import egocentric_memory
-from trainer.hyperparams import model_kwargs, resolve_hyperparams
-from trainer.remote_env import Obstacles, env_settings
-from trainer.train import (
+from covrl.agents.bitgrid import bit_grid
+from covrl.agents.checkpoints import algorithm_class, read_settings, save_checkpoint
+from covrl.agents.local_window import QUANTUM
+from covrl.agents.planners import RolloutPlanner
+from covrl.agents.robot_map import RobotMap
+from covrl.protocol.errors import ProtocolError
+from covrl.protocol.version import PROTOCOL_VERSION
+from covrl.rules.files import write_atomic
+from covrl.rules.observation import egocentric_memory
+from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
+from covrl.trainer.remote_env import Obstacles, env_settings
+from covrl.trainer.train import (
     Endpoints,
     TrainingStopped,
     UsageError,
@@ -182,7 +182,7 @@ def run_imitation(
     :param overrides: ``key=value`` hyperparameter overrides, applied after ``config``.
     :param connect: Zenoh endpoint(s) of a running simulator (``None``: start a local one). Any
         simulator with the ``paper`` observation will do: the egocentric observation and the
-        action masks are computed on this side (:mod:`agents.memory`).
+        action masks are computed on this side (:mod:`covrl.agents.memory`).
     :param sim_id: the simulator(s) to use.
     :param zenoh_config: Zenoh JSON5 configuration file.
     :param seed: seed of the layouts and the network (``None``: random).
@@ -196,7 +196,7 @@ def run_imitation(
     :param height: grid height in cells.
     :param verbose: 1 prints one line per round, 0 nothing.
     :param observation: the student's observation: ``"egocentric"`` (the grid's size) or ``"local"``
-        (:mod:`agents.local_window`, the same size on every grid; the teacher then reads the
+        (:mod:`covrl.agents.local_window`, the same size on every grid; the teacher then reads the
         robots' memories).
     :param sizes: square grid sides to train on together (``local`` only; ``width``/``height``
         are then ignored): every round plays ``n_envs`` environments of each size, on one

@@ -1,15 +1,15 @@
 """The robot's memory in a training run: its gymnasium wrapper and the settings asked of the simulator.
 
-The memory itself is :class:`agents.memory.RobotMemory` (pure NumPy, the agents' side). Here:
+The memory itself is :class:`covrl.agents.memory.RobotMemory` (pure NumPy, the agents' side). Here:
 
 - :class:`RobotMemoryEnv` is the ``gymnasium.Wrapper`` of one environment (e.g. a
-  :class:`~trainer.remote_env.RemoteCoverageEnv` on the ``paper`` preset);
-- :class:`trainer.vec_env.RobotMemoryVecEnv` is the SB3 ``VecEnvWrapper`` of a batch (e.g. a
-  :class:`~trainer.vec_env.RemoteVecEnv`), autoresets included (it lives beside the VecEnv, so
+  :class:`~covrl.trainer.remote_env.RemoteCoverageEnv` on the ``paper`` preset);
+- :class:`covrl.trainer.vec_env.RobotMemoryVecEnv` is the SB3 ``VecEnvWrapper`` of a batch (e.g. a
+  :class:`~covrl.trainer.vec_env.RemoteVecEnv`), autoresets included (it lives beside the VecEnv, so
   that this module needs no SB3);
 - :func:`simulator_settings` turns a run's environment settings into what the simulator is
   asked for (the ``paper`` preset where the observation is computed agent-side), and
-  :func:`protocol.presets.check_presets` checks that the simulator offers it before a session is created.
+  :func:`covrl.protocol.presets.check_presets` checks that the simulator offers it before a session is created.
 
 Both wrappers answer ``action_masks()`` the way sb3-contrib's ``MaskablePPO`` asks for masks.
 """
@@ -21,15 +21,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
-from rules.observation import PAPER_SIZE
-from trainer.remote_env import RemoteCoverageEnv
+from covrl.agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
+from covrl.rules.observation import PAPER_SIZE
+from covrl.trainer.remote_env import RemoteCoverageEnv
 
 
 def simulator_settings(settings: dict[str, Any]) -> dict[str, Any]:
     """The settings to ask the simulator for: the ``paper`` preset where the observation is computed agent-side.
 
-    :param settings: environment settings (:func:`trainer.remote_env.env_settings`), with the
+    :param settings: environment settings (:func:`covrl.trainer.remote_env.env_settings`), with the
         observation the policy sees.
     :return: a copy, ``observation`` replaced by ``"paper"`` when it is one of :data:`AGENT_SIDE_OBSERVATIONS`.
     """
@@ -59,10 +59,10 @@ def make_coverage_env(observation: str = "paper", **kwargs: Any) -> gym.Env:
     """The environment ``gymnasium.make("covrl/Coverage-v0", ...)`` builds.
 
     :param observation: a preset of the simulator, or one the agent computes (``egocentric``,
-        ``local``): then a :class:`~trainer.remote_env.RemoteCoverageEnv` on the paper's
+        ``local``): then a :class:`~covrl.trainer.remote_env.RemoteCoverageEnv` on the paper's
         observation inside a :class:`RobotMemoryEnv`, so that any simulator with the paper's
         sensors serves it.
-    :param kwargs: the other arguments of :class:`~trainer.remote_env.RemoteCoverageEnv`.
+    :param kwargs: the other arguments of :class:`~covrl.trainer.remote_env.RemoteCoverageEnv`.
     """
     if observation in AGENT_SIDE_OBSERVATIONS:
         return RobotMemoryEnv(RemoteCoverageEnv(observation="paper", **kwargs), observation)
@@ -77,7 +77,7 @@ class RobotMemoryEnv(gym.Wrapper):
     its rays do not show blocked (what ``MaskablePPO`` reads).
 
     :param env: an environment whose observations are the paper's, e.g. a
-        :class:`~trainer.remote_env.RemoteCoverageEnv` created with ``observation="paper"``.
+        :class:`~covrl.trainer.remote_env.RemoteCoverageEnv` created with ``observation="paper"``.
     :param observation: ``"egocentric"`` or ``"paper"``.
     :param width: grid width (default: ``env.unwrapped.settings["width"]``).
     :param height: grid height (default: from the settings too).

@@ -1,7 +1,7 @@
 """Feature extractors for the ``egocentric`` observation, chosen by name in the hyperparameters.
 
 ``policy_kwargs: {features_extractor_class: frontier_distance}`` in a ``--config`` file puts
-one in front of SB3's MLP (:func:`trainer.hyperparams.model_kwargs` turns the name into the
+one in front of SB3's MLP (:func:`covrl.trainer.hyperparams.model_kwargs` turns the name into the
 class, so the run's settings stay plain JSON).
 
 :class:`FrontierDistance` is a planning layer with no weights, in the spirit of value iteration

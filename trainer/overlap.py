@@ -3,7 +3,7 @@
 SB3's ``collect_rollouts`` is a synchronous loop: the trainer runs the policy on every
 environment, sends one step request, waits, and does its bookkeeping (callbacks, the rollout
 buffer). Half of the time one process waits for the other. :class:`OverlappedRollouts`
-replaces that loop, on a :class:`~trainer.grouped_vec_env.GroupedVecEnv`, by a pipeline
+replaces that loop, on a :class:`~covrl.trainer.grouped_vec_env.GroupedVecEnv`, by a pipeline
 (Sample Factory's double-buffered sampling): at step ``t``, for each group in turn, wait for the
 group's step ``t - 1``, compute its actions and send its step ``t``; then, with every group's
 step ``t`` in flight, do the bookkeeping of step ``t - 1``. With one group (one environment)
@@ -56,7 +56,7 @@ from stable_baselines3.common.distributions import CategoricalDistribution
 from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 
-from trainer.grouped_vec_env import GroupedVecEnv
+from covrl.trainer.grouped_vec_env import GroupedVecEnv
 
 
 def policy_step(policy: Any, obs: torch.Tensor, noise: torch.Tensor, action_masks: np.ndarray | None = None):
@@ -92,7 +92,7 @@ def can_overlap(model: BaseAlgorithm, env: VecEnv) -> bool:
     """
     Whether :class:`OverlappedRollouts` pipelines ``model``'s rollouts on ``env``.
 
-    :return: True for a :class:`~trainer.grouped_vec_env.GroupedVecEnv` (not wrapped further),
+    :return: True for a :class:`~covrl.trainer.grouped_vec_env.GroupedVecEnv` (not wrapped further),
         a discrete action space, a categorical policy over a single observation array, no gSDE.
     """
     return (
@@ -250,11 +250,11 @@ def _record(model: Any, env: GroupedVecEnv, callback: BaseCallback, rollout_buff
 
 
 class OverlappedPPO(OverlappedRollouts, PPO):
-    """SB3's PPO with overlapped rollouts on a :class:`~trainer.grouped_vec_env.GroupedVecEnv`."""
+    """SB3's PPO with overlapped rollouts on a :class:`~covrl.trainer.grouped_vec_env.GroupedVecEnv`."""
 
 
 class OverlappedA2C(OverlappedRollouts, A2C):
-    """SB3's A2C with overlapped rollouts on a :class:`~trainer.grouped_vec_env.GroupedVecEnv`."""
+    """SB3's A2C with overlapped rollouts on a :class:`~covrl.trainer.grouped_vec_env.GroupedVecEnv`."""
 
 
 class OverlappedMaskablePPO(OverlappedRollouts, MaskablePPO):

@@ -2,7 +2,7 @@
 
 Every ``N`` steps the policy being trained plays each layout of a fixed scenario file once,
 exactly as ``covrl eval`` would (a session of its own on the training simulator, sampled moves
-seeded with 0), and :class:`trainer.callbacks.PeriodicEvaluationCallback` logs the figures and
+seeded with 0), and :class:`covrl.trainer.callbacks.PeriodicEvaluationCallback` logs the figures and
 keeps the best model.
 """
 
@@ -13,10 +13,10 @@ from typing import Any, Callable
 
 import torch
 
-from agents.batch import PolicyAgent
-from evaluation.metrics import Summary, episode_metrics, summarize
-from evaluation.runner import evaluate
-from rules.scenarios import Scenario, read_scenarios
+from covrl.agents.batch import PolicyAgent
+from covrl.evaluation.metrics import Summary, episode_metrics, summarize
+from covrl.evaluation.runner import evaluate
+from covrl.rules.scenarios import Scenario, read_scenarios
 
 # Environments stepped together while evaluating (at most one per scenario).
 EVAL_ENVS = 64
@@ -50,7 +50,7 @@ def scenario_evaluator(
     ``evaluate(model)``: play every scenario once with the model and summarise, as ``covrl eval`` does.
 
     :param scenarios: the layouts (see :func:`read_eval_scenarios`).
-    :param client_of: returns the :class:`~protocol.client.SimClient` to open the evaluation
+    :param client_of: returns the :class:`~covrl.protocol.client.SimClient` to open the evaluation
         session on (called at each evaluation: after a reconnect it is a new one).
     :param env_settings: the training environment's settings (observation, reward, coverage rule, cap).
     :param seed: seed of the sampled moves; torch's global generator is restored afterwards, so
@@ -87,10 +87,10 @@ def evaluation_callbacks(
     :param env_settings: the training environment's settings.
     :param client_of: returns the client of the simulator to evaluate on.
     :param save_best: saves the current model as the run's best one.
-    :return: ``[]`` or one :class:`~trainer.callbacks.PeriodicEvaluationCallback`.
+    :return: ``[]`` or one :class:`~covrl.trainer.callbacks.PeriodicEvaluationCallback`.
     :raises ValueError: ``eval_every`` without ``eval_scenarios``, a period below 1, or a bad scenario file.
     """
-    from trainer.callbacks import PeriodicEvaluationCallback
+    from covrl.trainer.callbacks import PeriodicEvaluationCallback
 
     if eval_scenarios is None:
         if eval_every is not None:

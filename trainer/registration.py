@@ -1,9 +1,9 @@
 """The Gymnasium ids of covrl's environment, registered when the ``trainer`` package is imported.
 
-``gymnasium.make(ENV_ID)`` gives a :class:`trainer.remote_env.RemoteCoverageEnv` (wrapped in
-:class:`trainer.memory.RobotMemoryEnv` for an observation the agent computes, ``egocentric`` or
+``gymnasium.make(ENV_ID)`` gives a :class:`covrl.trainer.remote_env.RemoteCoverageEnv` (wrapped in
+:class:`covrl.trainer.memory.RobotMemoryEnv` for an observation the agent computes, ``egocentric`` or
 ``local``: the simulator is then asked for the paper's) and ``gymnasium.make_vec(ENV_ID,
-num_envs=N)`` a :class:`trainer.gym_vector.CoverageVectorEnv` (one batched session per
+num_envs=N)`` a :class:`covrl.trainer.gym_vector.CoverageVectorEnv` (one batched session per
 simulator, not N single environments). Without ``connect`` either
 one starts a local simulator process and stops it on ``close()``.
 """
@@ -21,8 +21,8 @@ def register_envs() -> None:
         return
     gym.register(
         id=ENV_ID,
-        entry_point="trainer.memory:make_coverage_env",
-        vector_entry_point="trainer.gym_vector:CoverageVectorEnv",
+        entry_point="covrl.trainer.memory:make_coverage_env",
+        vector_entry_point="covrl.trainer.gym_vector:CoverageVectorEnv",
         # The simulator truncates episodes itself (max_steps, the grid's rules.episode.episode_cap by default): no TimeLimit wrapper.
         max_episode_steps=None,
     )

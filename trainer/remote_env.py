@@ -2,8 +2,8 @@
 
 The environment is a session of one environment created with ``autoreset=False``
 (PROTOCOL.md 4.2): every ``reset`` and ``step`` is one request to the simulator. It is
-registered as ``covrl/Coverage-v0`` (:mod:`trainer.registration`); many environments stepped
-together in batched requests are :class:`trainer.gym_vector.CoverageVectorEnv`.
+registered as ``covrl/Coverage-v0`` (:mod:`covrl.trainer.registration`); many environments stepped
+together in batched requests are :class:`covrl.trainer.gym_vector.CoverageVectorEnv`.
 """
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from agents.spaces import to_gym_space
-from protocol.client import SimClient
-from rules.episode import episode_cap
-from trainer.env_resources import EnvResources
-from trainer.episode_view import RENDER_MODES, EpisodeView
+from covrl.agents.spaces import to_gym_space
+from covrl.protocol.client import SimClient
+from covrl.rules.episode import episode_cap
+from covrl.trainer.env_resources import EnvResources
+from covrl.trainer.episode_view import RENDER_MODES, EpisodeView
 
 
 Obstacles = int | tuple[int, int] | list[int]  # a count, or [low, high] drawn per layout (protocol 1.1)
@@ -40,10 +40,10 @@ def env_settings(
     Collect the world settings of PROTOCOL.md 4.2 that the trainer's environments share.
 
     With ``scenarios``, ``width`` and ``height`` are the scenarios' own (they must all share one size).
-    Without ``max_steps`` the cap is the grid's :func:`~rules.episode.episode_cap` (500 on 9 x 9).
+    Without ``max_steps`` the cap is the grid's :func:`~covrl.rules.episode.episode_cap` (500 on 9 x 9).
 
     :return: a dict usable both as ``create`` settings and as keyword arguments of
-        :class:`RemoteCoverageEnv` / :class:`trainer.vec_env.RemoteVecEnv`.
+        :class:`RemoteCoverageEnv` / :class:`covrl.trainer.vec_env.RemoteVecEnv`.
     """
     if scenarios:
         width, height = scenarios[0]["width"], scenarios[0]["height"]
@@ -128,9 +128,9 @@ class RemoteCoverageEnv(gym.Env):
     :param observation: observation preset name.
     :param reward: reward preset name.
     :param max_steps: episode cap; reaching it truncates the episode (default: the grid's,
-        :func:`rules.episode.episode_cap`: 500 on 9 x 9).
+        :func:`covrl.rules.episode.episode_cap`: 500 on 9 x 9).
     :param sim_id: id of the simulator to use (default: the first one discovered).
-    :param client: an open :class:`protocol.client.SimClient` to use instead of opening one;
+    :param client: an open :class:`covrl.protocol.client.SimClient` to use instead of opening one;
         it is left open by :meth:`close`.
     :param completable: redraw random layouts until every free cell is coverable.
     :param initial_coverage: ``"start"`` (the paper) or ``"window"``.

@@ -4,9 +4,9 @@ Read top to bottom, :func:`run_training`:
 
 1. settles the run's settings (fresh: the paper's defaults plus overrides; resumed: the
    settings stored in the checkpoint) and its directory ``runs/<algo>-<k>obs-<timestamp>/``;
-2. starts a :class:`~protocol.local.LocalSimulator` unless ``connect`` (or a Zenoh
+2. starts a :class:`~covrl.protocol.local.LocalSimulator` unless ``connect`` (or a Zenoh
    configuration file) says where simulators are;
-3. opens a :class:`~trainer.vec_env.RemoteVecEnv` and builds (or loads) the SB3 model;
+3. opens a :class:`~covrl.trainer.vec_env.RemoteVecEnv` and builds (or loads) the SB3 model;
 4. learns, with checkpoints at the paper's milestones, every ``save_every`` steps and at the
    end; on Ctrl-C or a lost or failing simulator it saves a checkpoint and raises
    :class:`TrainingStopped` carrying the exact command that resumes the run. With
@@ -30,30 +30,30 @@ import numpy as np
 import torch
 from stable_baselines3.common.vec_env import VecEnv
 
-from agents.checkpoints import algorithm_class, read_settings, run_dir_of, save_checkpoint
-from agents.memory import AGENT_SIDE_OBSERVATIONS
-from protocol.client import SimClient, discover_simulators
-from protocol.errors import ProtocolError, RequestTimeout, SimulatorLost
-from protocol.local import LocalSimulator, SimulatorStartError
-from protocol.transport import open_zenoh
-from protocol.version import PROTOCOL_VERSION
-from rules.files import write_atomic
-from trainer.callbacks import (
+from covrl.agents.checkpoints import algorithm_class, read_settings, renamed_objects, run_dir_of, save_checkpoint
+from covrl.agents.memory import AGENT_SIDE_OBSERVATIONS
+from covrl.protocol.client import SimClient, discover_simulators
+from covrl.protocol.errors import ProtocolError, RequestTimeout, SimulatorLost
+from covrl.protocol.local import LocalSimulator, SimulatorStartError
+from covrl.protocol.transport import open_zenoh
+from covrl.protocol.version import PROTOCOL_VERSION
+from covrl.rules.files import write_atomic
+from covrl.trainer.callbacks import (
     CoverageStatsCallback,
     MilestoneCheckpointCallback,
     ProgressCallback,
     paper_milestones,
     step_checkpoint_name,
 )
-from trainer.eager_vec_env import EagerRemoteVecEnv
-from trainer.grouped_vec_env import split_groups
-from trainer.hyperparams import model_kwargs, resolve_hyperparams
-from trainer.memory import simulator_settings
-from trainer.overlap import overlap_groups, overlapped_class
-from trainer.periodic_eval import evaluation_callbacks
-from trainer.remote_env import env_settings
-from trainer.training_log import training_logger
-from trainer.vec_env import RemoteVecEnv, RobotMemoryVecEnv
+from covrl.trainer.eager_vec_env import EagerRemoteVecEnv
+from covrl.trainer.grouped_vec_env import split_groups
+from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
+from covrl.trainer.memory import simulator_settings
+from covrl.trainer.overlap import overlap_groups, overlapped_class
+from covrl.trainer.periodic_eval import evaluation_callbacks
+from covrl.trainer.remote_env import env_settings
+from covrl.trainer.training_log import training_logger
+from covrl.trainer.vec_env import RemoteVecEnv, RobotMemoryVecEnv
 
 Endpoints = str | list[str] | None  # one Zenoh endpoint, several (one Zenoh session), or None
 
@@ -261,17 +261,17 @@ def open_simulators(
     """
     Start a local simulator (when neither ``connect`` nor ``zenoh_config`` says where simulators
     are), connect to the simulators (see :func:`open_clients`) and open a
-    :class:`~trainer.vec_env.RemoteVecEnv` of ``n_envs`` environments (default: one per simulator)
+    :class:`~covrl.trainer.vec_env.RemoteVecEnv` of ``n_envs`` environments (default: one per simulator)
     over them. Used at the start of a run and again after a reconnect.
 
     The simulators are asked for the ``paper`` observation whenever the run's observation is
-    computed agent-side (``egocentric``, :mod:`agents.memory`), so that any simulator that
+    computed agent-side (``egocentric``, :mod:`covrl.agents.memory`), so that any simulator that
     implements the paper's sensors serves the run; the environment is then wrapped in a
-    :class:`~trainer.vec_env.RobotMemoryVecEnv`, which also gives the action masks (for the
+    :class:`~covrl.trainer.vec_env.RobotMemoryVecEnv`, which also gives the action masks (for the
     ``paper`` observation too). Other presets are the simulator's own and pass through.
 
     :param timeout: seconds to wait for each simulator to appear.
-    :param overlap: split the environments into groups (:func:`trainer.overlap.overlap_groups`,
+    :param overlap: split the environments into groups (:func:`covrl.trainer.overlap.overlap_groups`,
         one session per group and simulator) for overlapped rollouts; False: one RemoteVecEnv.
     :return: everything opened (the caller closes it).
     :raises UsageError: ``n_envs`` is fewer than the simulators.
@@ -374,11 +374,11 @@ def run_training(
     :param overrides: ``key=value`` hyperparameter overrides, applied after ``config``.
     :param save_every: steps between periodic checkpoints (default: a twentieth of ``steps``).
     :param observation: observation preset (default ``"paper"``); ``"egocentric"`` is computed
-        on the trainer's side from the simulator's ``paper`` observation (:mod:`agents.memory`).
+        on the trainer's side from the simulator's ``paper`` observation (:mod:`covrl.agents.memory`).
     :param width: grid width in cells (default 9, the paper's).
     :param height: grid height in cells (default 9).
     :param milestones: step counts of the named checkpoints (default: the paper's, see
-        :func:`trainer.callbacks.paper_milestones`).
+        :func:`covrl.trainer.callbacks.paper_milestones`).
     :param reconnect: when the simulator is lost, save a checkpoint and wait up to
         ``reconnect_timeout`` seconds for a simulator at the same endpoint (the same ids, if
         given; a fresh local one without ``connect``), then continue training on it.
@@ -388,7 +388,7 @@ def run_training(
     :param eval_scenarios: a scenario file to evaluate the policy on every ``eval_every`` steps
         (as ``covrl eval`` does); the best model so far is saved as ``best_model.zip``.
     :param eval_every: steps between evaluations (default: ``save_every``).
-    :param overlap: overlapped rollouts (:mod:`trainer.overlap`: the simulator steps one group of
+    :param overlap: overlapped rollouts (:mod:`covrl.trainer.overlap`: the simulator steps one group of
         environments while the policy acts for another; the same training as SB3's loop); False:
         SB3's synchronous loop.
     :return: where things went and the statistics of the last 100 episodes.
@@ -414,7 +414,7 @@ def run_training(
             raise UsageError(f"--out: a resumed run stays in its own directory ({run_dir_of(resume)})")
         algo, env_kwargs, hyperparams = stored["algo"], stored["env"], stored["hyperparams"]
         n_envs = n_envs or stored["n_envs"]
-        seed = stored.get("seed") if seed is None else seed  # the run keeps its seed unless told another
+        seed = resumed_seed(stored, seed)
         steps = steps or stored["total_steps"]
         save_every = save_every or stored.get("save_every")
         run_dir = run_dir_of(resume)
@@ -612,6 +612,18 @@ def check_not_env_settings(overrides: list[str] | tuple[str, ...]) -> None:
             )
 
 
+def resumed_seed(stored: dict[str, Any], seed: int | None) -> int | None:
+    """
+    The seed a resumed run goes on with: ``seed`` when given, else the run's own.
+
+    :param stored: the checkpoint's settings; checkpoints written before the seed was kept at
+        their top level hold it only in ``stored["env"]``.
+    """
+    if seed is not None:
+        return seed
+    return stored["seed"] if stored.get("seed") is not None else stored["env"].get("seed")
+
+
 def load_on(cls: type, checkpoint: str | Path, env: VecEnv, device: str = "auto") -> Any:
     """
     Load ``checkpoint`` with ``env`` attached (to train on).
@@ -619,7 +631,7 @@ def load_on(cls: type, checkpoint: str | Path, env: VecEnv, device: str = "auto"
     :raises UsageError: in one line, when the model's observation or action space is not the environment's.
     """
     try:
-        return cls.load(checkpoint, env=env, device=device)
+        return cls.load(checkpoint, env=env, device=device, custom_objects=renamed_objects(checkpoint))
     except ValueError as exc:
         if "spaces do not match" not in str(exc):
             raise

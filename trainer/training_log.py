@@ -2,7 +2,7 @@
 
 SB3 prints its table of statistics after every rollout (49 tables in a 100k-step run of the
 paper's PPO). ``covrl train`` shows progress with its own few figures instead
-(:class:`trainer.callbacks.ProgressCallback`) and sends the tables to ``<run>/tb/`` (TensorBoard)
+(:class:`covrl.trainer.callbacks.ProgressCallback`) and sends the tables to ``<run>/tb/`` (TensorBoard)
 and ``<run>/train.log`` (the same tables as text); ``verbose=2`` prints them too.
 """
 

@@ -7,7 +7,7 @@ The reply's ``final`` block becomes SB3's ``terminal_observation``, ``TimeLimit.
 ``episode`` and ``is_success`` infos, so no ``Monitor`` wrapper is needed.
 
 :class:`RobotMemoryVecEnv` wraps a VecEnv on the ``paper`` observation in its robots' memories
-(:class:`agents.memory.RobotMemory`): the ``egocentric`` observation and the action masks are
+(:class:`covrl.agents.memory.RobotMemory`): the ``egocentric`` observation and the action masks are
 computed on the trainer's side, so a simulator needs only the paper's sensors.
 """
 
@@ -21,14 +21,14 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn, VecEnvWrapper
 
-from agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
-from agents.spaces import to_gym_space
-from protocol.client import RemoteSession, SimClient
-from protocol.errors import ProtocolError
-from protocol.presets import check_presets
-from rules.observation import PAPER_RAYS
-from trainer.memory import check_paper_space, setting
-from trainer.remote_env import Obstacles, env_settings, info_at
+from covrl.agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
+from covrl.agents.spaces import to_gym_space
+from covrl.protocol.client import RemoteSession, SimClient
+from covrl.protocol.errors import ProtocolError
+from covrl.protocol.presets import check_presets
+from covrl.rules.observation import PAPER_RAYS
+from covrl.trainer.memory import check_paper_space, setting
+from covrl.trainer.remote_env import Obstacles, env_settings, info_at
 
 
 def split_envs(n_envs: int, n_parts: int) -> list[int]:
@@ -64,9 +64,9 @@ class RemoteVecEnv(VecEnv):
     :param observation: observation preset name.
     :param reward: reward preset name.
     :param max_steps: episode cap; reaching it truncates the episode (default: the grid's,
-        :func:`rules.episode.episode_cap`: 500 on 9 x 9).
+        :func:`covrl.rules.episode.episode_cap`: 500 on 9 x 9).
     :param sim_id: id of the simulator to use with ``connect``.
-    :param client: one open :class:`protocol.client.SimClient` to use (left open by :meth:`close`).
+    :param client: one open :class:`covrl.protocol.client.SimClient` to use (left open by :meth:`close`).
     :param clients: several open clients, one per simulator, to spread the environments over.
     :param completable: redraw random layouts until every free cell is coverable.
     :param initial_coverage: ``"start"`` (the paper) or ``"window"``.
@@ -322,7 +322,7 @@ class RobotMemoryVecEnv(VecEnvWrapper):
     ``env_method("action_masks")`` give the masks ``MaskablePPO`` reads.
 
     :param venv: a VecEnv whose observations are the paper's, e.g. a
-        :class:`~trainer.vec_env.RemoteVecEnv` created with ``observation="paper"``.
+        :class:`~covrl.trainer.vec_env.RemoteVecEnv` created with ``observation="paper"``.
     :param observation: ``"egocentric"`` or ``"paper"`` (then only the masks are added).
     :param width: grid width (default: ``venv.settings["width"]``).
     :param height: grid height (default: from the settings too).

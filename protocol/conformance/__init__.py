@@ -8,31 +8,31 @@ does not list the capability in ``hello``.
 
 One module per operation or concern, each readable on its own:
 
-- :mod:`~protocol.conformance.discovery`, :mod:`~protocol.conformance.hello`,
-  :mod:`~protocol.conformance.create`, :mod:`~protocol.conformance.reset`,
-  :mod:`~protocol.conformance.step`, :mod:`~protocol.conformance.close`,
-  :mod:`~protocol.conformance.status`, :mod:`~protocol.conformance.stream`: the operations;
-- :mod:`~protocol.conformance.world` (the rules of section 7), :mod:`~protocol.conformance.wire`
-  (sections 1-2), :mod:`~protocol.conformance.errors` (section 5),
-  :mod:`~protocol.conformance.liveliness` (section 8);
-- the shared parts: :mod:`~protocol.conformance.checks` (results, :func:`expect`),
-  :mod:`~protocol.conformance.rpc` (raw requests), :mod:`~protocol.conformance.harness` (the
-  simulator under test and session helpers), :mod:`~protocol.conformance.replies` (reply
-  formats), :mod:`~protocol.conformance.runner` (the order of the checks, running them).
+- :mod:`~covrl.protocol.conformance.discovery`, :mod:`~covrl.protocol.conformance.hello`,
+  :mod:`~covrl.protocol.conformance.create`, :mod:`~covrl.protocol.conformance.reset`,
+  :mod:`~covrl.protocol.conformance.step`, :mod:`~covrl.protocol.conformance.close`,
+  :mod:`~covrl.protocol.conformance.status`, :mod:`~covrl.protocol.conformance.stream`: the operations;
+- :mod:`~covrl.protocol.conformance.world` (the rules of section 7), :mod:`~covrl.protocol.conformance.wire`
+  (sections 1-2), :mod:`~covrl.protocol.conformance.errors` (section 5),
+  :mod:`~covrl.protocol.conformance.liveliness` (section 8);
+- the shared parts: :mod:`~covrl.protocol.conformance.checks` (results, :func:`expect`),
+  :mod:`~covrl.protocol.conformance.rpc` (raw requests), :mod:`~covrl.protocol.conformance.harness` (the
+  simulator under test and session helpers), :mod:`~covrl.protocol.conformance.replies` (reply
+  formats), :mod:`~covrl.protocol.conformance.runner` (the order of the checks, running them).
 
 Use it from Python::
 
-    from protocol.conformance import run_conformance
+    from covrl.protocol.conformance import run_conformance
     results = run_conformance("tcp/127.0.0.1:7447")
     assert all(r.passed for r in results)
 
 or from the shell: ``covrl conformance --connect tcp/127.0.0.1:7447``.
 """
 
-from protocol.conformance.checks import CheckFailed, CheckResult, CheckSkipped, expect
-from protocol.conformance.harness import SessionInfo
-from protocol.conformance.rpc import Reply, Rpc
-from protocol.conformance.runner import CHECKS, ConformanceSuite, all_passed, format_results, run_conformance
+from covrl.protocol.conformance.checks import CheckFailed, CheckResult, CheckSkipped, expect
+from covrl.protocol.conformance.harness import SessionInfo
+from covrl.protocol.conformance.rpc import Reply, Rpc
+from covrl.protocol.conformance.runner import CHECKS, ConformanceSuite, all_passed, format_results, run_conformance
 
 __all__ = [
     "CHECKS", "CheckFailed", "CheckResult", "CheckSkipped", "ConformanceSuite", "Reply", "Rpc", "SessionInfo",

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.reference_world import Scenario
+from covrl.protocol.reference_world import Scenario
 
 
 @dataclass

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.conformance.checks import expect, field
-from protocol.conformance.harness import Harness
+from covrl.protocol.conformance.checks import expect, field
+from covrl.protocol.conformance.harness import Harness
 
 
 def check_error_closed_session(h: Harness) -> str:

@@ -11,9 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from protocol.conformance.checks import expect, field
-from protocol.conformance.harness import DEFAULT_SETTINGS, SETTING_KEYS, Harness
-from protocol.reference_world import PAPER_OBS_SIZE, Scenario
+from covrl.protocol.conformance.checks import expect, field
+from covrl.protocol.conformance.harness import DEFAULT_SETTINGS, SETTING_KEYS, Harness
+from covrl.protocol.reference_world import PAPER_OBS_SIZE, Scenario
 
 
 def check_create(h: Harness) -> str:

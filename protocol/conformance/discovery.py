@@ -1,17 +1,17 @@
 """Discovery (PROTOCOL.md section 8): the simulator's liveliness token lists it.
 
 The first check of the suite: it finds the simulator to test and sets up the harness's
-:class:`~protocol.conformance.rpc.Rpc`.
+:class:`~covrl.protocol.conformance.rpc.Rpc`.
 """
 
 from __future__ import annotations
 
 import time
 
-from protocol.conformance.checks import CheckFailed
-from protocol.conformance.harness import Harness
-from protocol.conformance.rpc import Rpc
-from protocol.keys import SIM_TOKEN_ALL, sim_id_from_token
+from covrl.protocol.conformance.checks import CheckFailed
+from covrl.protocol.conformance.harness import Harness
+from covrl.protocol.conformance.rpc import Rpc
+from covrl.protocol.keys import SIM_TOKEN_ALL, sim_id_from_token
 
 
 def check_discovery(h: Harness) -> str:

@@ -12,11 +12,11 @@ import secrets
 
 import numpy as np
 
-from protocol.codec import MAX_DEPTH, encode
-from protocol.conformance.checks import CheckSkipped, expect, field
-from protocol.conformance.harness import Harness
-from protocol.keys import client_token
-from protocol.version import PROTOCOL_VERSION, parse_version
+from covrl.protocol.codec import MAX_DEPTH, encode
+from covrl.protocol.conformance.checks import CheckSkipped, expect, field
+from covrl.protocol.conformance.harness import Harness
+from covrl.protocol.keys import client_token
+from covrl.protocol.version import PROTOCOL_VERSION, parse_version
 
 # The largest request this suite sends to test ``too_large``; above it the check is skipped.
 MAX_TOO_LARGE_PROBE = 64 * 1024 * 1024

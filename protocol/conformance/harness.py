@@ -1,6 +1,6 @@
 """The state every check shares: the simulator under test, its hello reply, and session helpers.
 
-:class:`Harness` holds the Zenoh session, the :class:`~protocol.conformance.rpc.Rpc` to the
+:class:`Harness` holds the Zenoh session, the :class:`~covrl.protocol.conformance.rpc.Rpc` to the
 simulator (set by the ``discovery`` check), the ``hello`` reply (set by the ``hello`` check)
 and the sessions the running check opened, which are closed after it. Its helpers create,
 reset and step sessions and check every reply's format on the way, so that a check reads as
@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from protocol.conformance.checks import CheckFailed, CheckSkipped, check_space, expect, field
-from protocol.conformance.replies import check_reset_reply, check_step_reply
-from protocol.conformance.rpc import Rpc
-from protocol.keys import client_token, validate_id
-from protocol.version import CAPABILITIES, PROTOCOL_VERSION
+from covrl.protocol.conformance.checks import CheckFailed, CheckSkipped, check_space, expect, field
+from covrl.protocol.conformance.replies import check_reset_reply, check_step_reply
+from covrl.protocol.conformance.rpc import Rpc
+from covrl.protocol.keys import client_token, validate_id
+from covrl.protocol.version import CAPABILITIES, PROTOCOL_VERSION
 
 # Default settings of PROTOCOL.md section 4.2 (``seed`` is left out: null means fresh entropy,
 # and a simulator may echo the seed it drew).

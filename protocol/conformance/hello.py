@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import secrets
 
-from protocol.conformance.checks import CheckFailed, expect, field
-from protocol.conformance.harness import Harness
-from protocol.errors import ProtocolError
-from protocol.keys import client_token
-from protocol.version import PROTOCOL_VERSION, parse_version
+from covrl.protocol.conformance.checks import CheckFailed, expect, field
+from covrl.protocol.conformance.harness import Harness
+from covrl.protocol.errors import ProtocolError
+from covrl.protocol.keys import client_token
+from covrl.protocol.version import PROTOCOL_VERSION, parse_version
 
 
 def check_hello(h: Harness) -> str:

@@ -10,9 +10,9 @@ from __future__ import annotations
 import secrets
 import time
 
-from protocol.conformance.checks import expect, field
-from protocol.conformance.harness import Harness
-from protocol.keys import SIM_TOKEN_ALL, client_token
+from covrl.protocol.conformance.checks import expect, field
+from covrl.protocol.conformance.harness import Harness
+from covrl.protocol.keys import SIM_TOKEN_ALL, client_token
 
 
 def check_client_liveliness(h: Harness) -> str:

@@ -3,7 +3,7 @@ against the reference model of section 7.
 
 The harness runs :func:`check_reset_reply` and :func:`check_step_reply` on every reset and step
 the suite sends, so every check also checks the formats. :func:`compare_env` compares one
-environment of a reply with :class:`~protocol.reference_world.ReferenceEnv`; it checks shapes
+environment of a reply with :class:`~covrl.protocol.reference_world.ReferenceEnv`; it checks shapes
 before values, so a simulator whose observation has another shape fails with a message.
 """
 
@@ -13,11 +13,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from protocol.conformance.checks import check_scenario, expect, expect_array, expect_in_space, field
-from protocol.reference_world import ReferenceEnv, Scenario, coverable_cells
+from covrl.protocol.conformance.checks import check_scenario, expect, expect_array, expect_in_space, field
+from covrl.protocol.reference_world import ReferenceEnv, Scenario, coverable_cells
 
 if TYPE_CHECKING:
-    from protocol.conformance.harness import SessionInfo
+    from covrl.protocol.conformance.harness import SessionInfo
 
 # Tolerances when comparing a simulator's float32 values with the reference model.
 OBS_ATOL = 1e-5

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.conformance.harness import Harness
-from protocol.conformance.replies import check_reset_reply, compare_env
-from protocol.reference_world import ReferenceEnv, Scenario
+from covrl.protocol.conformance.harness import Harness
+from covrl.protocol.conformance.replies import check_reset_reply, compare_env
+from covrl.protocol.reference_world import ReferenceEnv, Scenario
 
 
 def check_reset(h: Harness) -> str:

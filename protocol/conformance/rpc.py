@@ -13,10 +13,10 @@ from typing import Any
 
 import zenoh
 
-from protocol.codec import decode, encode
-from protocol.conformance.checks import CheckFailed, expect
-from protocol.errors import ProtocolError
-from protocol.keys import rpc_key
+from covrl.protocol.codec import decode, encode
+from covrl.protocol.conformance.checks import CheckFailed, expect
+from covrl.protocol.errors import ProtocolError
+from covrl.protocol.keys import rpc_key
 
 
 @dataclass

@@ -15,12 +15,12 @@ from pathlib import Path
 
 import zenoh
 
-from protocol.conformance import (
+from covrl.protocol.conformance import (
     close, create, discovery, errors, hello, liveliness, reset, status, step, stream, wire, world,
 )
-from protocol.conformance.checks import CheckFailed, CheckResult, CheckSkipped
-from protocol.conformance.harness import Harness
-from protocol.keys import validate_id
+from covrl.protocol.conformance.checks import CheckFailed, CheckResult, CheckSkipped
+from covrl.protocol.conformance.harness import Harness
+from covrl.protocol.keys import validate_id
 
 Check = Callable[[Harness], str]
 
@@ -141,7 +141,7 @@ def _zenoh_for(target: zenoh.Session | str | Sequence[str] | None, config_file: 
     if isinstance(target, zenoh.Session):
         yield target
         return
-    from protocol.transport import open_zenoh
+    from covrl.protocol.transport import open_zenoh
 
     zsession = open_zenoh(connect=target, config_file=config_file)
     try:

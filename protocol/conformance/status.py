@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.codec import encode
-from protocol.conformance.checks import expect, field
-from protocol.conformance.harness import Harness
+from covrl.protocol.codec import encode
+from covrl.protocol.conformance.checks import expect, field
+from covrl.protocol.conformance.harness import Harness
 
 # The window of ``load.steps_per_second`` (section 4.6).
 RATE_WINDOW_SECONDS = 10.0

@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from protocol.conformance.checks import CheckFailed, check_scenario, expect
-from protocol.conformance.harness import Harness, random_actions
-from protocol.conformance.replies import RETURN_ATOL, RETURN_RTOL, compare_env, first_difference
-from protocol.reference_world import ReferenceEnv
+from covrl.protocol.conformance.checks import CheckFailed, check_scenario, expect
+from covrl.protocol.conformance.harness import Harness, random_actions
+from covrl.protocol.conformance.replies import RETURN_ATOL, RETURN_RTOL, compare_env, first_difference
+from covrl.protocol.reference_world import ReferenceEnv
 
 
 def check_step_before_reset(h: Harness) -> str:

@@ -9,11 +9,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from protocol.codec import decode
-from protocol.conformance.checks import CheckFailed, expect, expect_array, expect_in_space, field
-from protocol.conformance.harness import Harness
-from protocol.errors import ProtocolError
-from protocol.keys import stream_all, stream_key
+from covrl.protocol.codec import decode
+from covrl.protocol.conformance.checks import CheckFailed, expect, expect_array, expect_in_space, field
+from covrl.protocol.conformance.harness import Harness
+from covrl.protocol.errors import ProtocolError
+from covrl.protocol.keys import stream_all, stream_key
 
 def check_stream(h: Harness) -> str:
     """With ``stream``, a subscriber on the session's stream key gets well-formed Frames;

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from protocol.conformance.checks import expect, field
-from protocol.conformance.harness import Harness
-from protocol.keys import rpc_key
+from covrl.protocol.conformance.checks import expect, field
+from covrl.protocol.conformance.harness import Harness
+from covrl.protocol.keys import rpc_key
 
 
 def check_unknown_fields_ignored(h: Harness) -> str:

@@ -8,10 +8,10 @@ import math
 
 import numpy as np
 
-from protocol.conformance.checks import expect
-from protocol.conformance.harness import Harness, SessionInfo, random_actions
-from protocol.conformance.replies import REWARD_ATOL, RETURN_ATOL, RETURN_RTOL, compare_env, first_difference
-from protocol.reference_world import ReferenceEnv, Scenario
+from covrl.protocol.conformance.checks import expect
+from covrl.protocol.conformance.harness import Harness, SessionInfo, random_actions
+from covrl.protocol.conformance.replies import REWARD_ATOL, RETURN_ATOL, RETURN_RTOL, compare_env, first_difference
+from covrl.protocol.reference_world import ReferenceEnv, Scenario
 
 
 def check_random_layouts(h: Harness) -> str:
