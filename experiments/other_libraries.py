@@ -15,7 +15,7 @@ run once. Needs the libraries (not covrl's dependencies)::
     python -m experiments.other_libraries --list          # the case names
 
 A hung case's processes are dumped with ``py-spy dump`` when py-spy is on ``PATH`` (and the
-case's main thread by ``faulthandler`` in any case) before they are killed; ``--verbose``
+case process's threads by ``faulthandler`` in any case) before they are killed; ``--verbose``
 prints what each case wrote to stderr.
 """
 
@@ -293,9 +293,11 @@ def first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {lines[0] if lines else ''}".rstrip(": ")
 
 
-def run_case(case: Case, endpoint: str, sim_id: str, num_envs: int, steps: int, timeout: float) -> int:
+def run_case(case: Case, endpoint: str, sim_id: str, num_envs: int, steps: int) -> int:
     """Run one case in this process and print its result line; the exit code is 0 either way."""
-    faulthandler.dump_traceback_later(max(1.0, timeout - 15.0), exit=False)  # a hang leaves its stack
+    # The driver sends SIGUSR1 to a hung case: its threads' stacks go to stderr. (A watchdog
+    # timer, dump_traceback_later, can crash a busy process: it reads running threads' frames.)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     result: dict[str, Any]
     try:
         if case.parent_opened:
@@ -311,7 +313,6 @@ def run_case(case: Case, endpoint: str, sim_id: str, num_envs: int, steps: int, 
     except Exception as exc:
         traceback.print_exc()
         result = {"status": "error", "detail": first_line(exc)}
-    faulthandler.cancel_dump_traceback_later()
     print(RESULT_PREFIX + json.dumps(result), flush=True)
     return 0
 
@@ -351,7 +352,11 @@ def dump_stacks(pgid: int) -> str:
         return ""
     dumps = []
     for pid in group_pids(pgid):
-        done = subprocess.run([py_spy, "dump", "--pid", str(pid)], capture_output=True, text=True, timeout=60)
+        try:
+            done = subprocess.run([py_spy, "dump", "--pid", str(pid)], capture_output=True, text=True, timeout=60)
+        except subprocess.TimeoutExpired:
+            dumps.append(f"py-spy dump --pid {pid}: no answer within 60 s")
+            continue
         dumps.append(done.stdout + done.stderr)
     return "\n".join(dumps)
 
@@ -367,13 +372,15 @@ def drive(case: Case, args: argparse.Namespace) -> Row:
         command = [
             sys.executable, "-m", "experiments.other_libraries", "--run-case", case.name,
             "--connect", sim.endpoint, "--sim-id", sim.sim_id, "--num-envs", str(args.num_envs),
-            "--steps", str(args.steps), "--timeout", str(args.timeout),
+            "--steps", str(args.steps),
         ]  # fmt: skip
         child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
         try:
             stdout, stderr = child.communicate(timeout=args.timeout)
         except subprocess.TimeoutExpired:
             stacks = dump_stacks(child.pid)
+            child.send_signal(signal.SIGUSR1)  # faulthandler: the case process's own dump, on stderr
+            time.sleep(1.0)
             os.killpg(child.pid, signal.SIGKILL)
             stdout, stderr = child.communicate()
             note = forked_error_note(stderr)
@@ -433,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cases = {case.name: case for case in all_cases()}
     if args.run_case:
-        return run_case(cases[args.run_case], args.connect, args.sim_id, args.num_envs, args.steps, args.timeout)
+        return run_case(cases[args.run_case], args.connect, args.sim_id, args.num_envs, args.steps)
     if args.list:
         print("\n".join(cases))
         return 0
