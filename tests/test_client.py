@@ -308,7 +308,7 @@ import numpy as np
 from covrl.protocol.client import SimClient
 from covrl.protocol.errors import SimulatorLost
 
-client = SimClient(sys.argv[1], sim_id=sys.argv[2])
+client = SimClient(sys.argv[1], sim_id=sys.argv[2], zenoh_config=sys.argv[3])
 session = client.create()
 session.reset()
 print("ready", flush=True)
@@ -324,13 +324,19 @@ client.close()
 
 
 def test_a_client_suspended_past_the_lease_says_so_rather_than_blaming_the_simulator(start_sim_server, tmp_path):
-    """The issue: a trainer stopped and continued (SIGSTOP/SIGCONT) reported that its simulator stopped."""
+    """The issue: a trainer stopped and continued (SIGSTOP/SIGCONT) reported that its simulator stopped.
+
+    Both sides announce a 1 s lease: the simulator then drops the silent client after 1 s, so the
+    resumed client finds its link closed. (With the client's default 10 s lease only the client's
+    own lease check could notice, and whether it ran before the simulator's queued keep-alives were
+    read after SIGCONT was a race: the test failed about 1 run in 3 under load.)
+    """
     lease = tmp_path / "lease.json5"
     lease.write_text(json.dumps({"transport": {"link": {"tx": {"lease": 1000}}}}))
     sim = start_sim_server("--zenoh-config", str(lease))
     script = tmp_path / "suspended_client.py"
     script.write_text(SUSPENDED_CLIENT)
-    child = subprocess.Popen([sys.executable, str(script), sim.endpoint, sim.sim_id], cwd=REPO_ROOT,
+    child = subprocess.Popen([sys.executable, str(script), sim.endpoint, sim.sim_id, str(lease)], cwd=REPO_ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              env={"PYTHONPATH": str(REPO_ROOT), "PATH": ""})
     try:
