@@ -40,3 +40,13 @@ def test_the_imitation_planner_covers_ten_obstacle_layouts_about_as_fast_as_the_
     planner = evaluate(lambda s: InProcessSession(**s), make_agent("rollout"), scenarios, num_envs=64).episodes
     mean = sum(e.steps for e in episodes) / len(episodes)
     assert mean <= 1.5 * sum(e.steps for e in planner) / len(planner)
+
+
+def test_the_a2c_with_32_step_rollouts_covers_the_open_grid():
+    # models/README.md: 100% / 130.60 steps over the 100 open layouts (sampling, seed 0).
+    scenarios = read_scenarios(REPO_ROOT / "scenarios" / "open-100.jsonl")[:20]
+    agent = load_model_agent(REPO_ROOT / "models" / "a2c-nsteps32-500k.zip", seed=0)
+    assert agent.observation == "paper"
+    episodes = evaluate(lambda s: InProcessSession(**s), agent, scenarios, num_envs=20).episodes
+    assert sum(e.success for e in episodes) >= 18
+    assert sum(e.steps for e in episodes) / len(episodes) < 200  # the paper's Table 1 A2C needed 157.84
