@@ -130,9 +130,13 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
 
 
 def _paper_models(models: list[ModelInfo], algo: str, obstacles: int) -> list[ModelInfo]:
-    """The models trained like the paper in one setting: ``paper-<algo>-...`` on the paper observation."""
+    """The models trained like the paper in one setting, on the paper observation.
+
+    ``paper-<algo>-...`` keeps the paper's hyperparameters; ``<algo>-...`` is a documented variant
+    of them (``a2c-nsteps32-500k``, models/README.md).
+    """
     return sorted(
-        (m for m in models if m.name.startswith(f"paper-{algo}-") and m.algo == algo
+        (m for m in models if m.name.startswith((f"paper-{algo}-", f"{algo}-")) and m.algo == algo
          and m.observation == "paper" and m.obstacles == obstacles),
         key=lambda m: (m.steps, m.name),
     )  # fmt: skip
@@ -172,6 +176,8 @@ def _model_label(row: PaperRow | None, model: ModelInfo | None) -> str:
     if row is not None:
         return row.label
     assert model is not None
+    if not model.name.startswith("paper-"):
+        return f"covrl only: `{model.name}` ({_steps(model.steps)} steps; not the paper's hyperparameters, see models/README.md)"
     return f"covrl only: `{model.name}` ({_steps(model.steps)} steps; the paper has no row)"
 
 

@@ -19,7 +19,8 @@ def test_results_tables_for_every_set(tmp_path):
         write_scenarios(scenarios / file, read_scenarios(REPO_ROOT / "scenarios" / file)[:3])
     models = tmp_path / "models"
     models.mkdir()
-    shutil.copy(REPO_ROOT / "models" / "paper-ppo-500k.zip", models / "paper-ppo-500k.zip")
+    for name in ("paper-ppo-500k.zip", "a2c-nsteps32-500k.zip"):
+        shutil.copy(REPO_ROOT / "models" / name, models / name)
     out = tmp_path / "RESULTS.md"
     done = subprocess.run(
         [sys.executable, "-m", "covrl", "results", "--models", str(models), "--scenarios", str(scenarios),
@@ -41,3 +42,7 @@ def test_results_tables_for_every_set(tmp_path):
     assert "not trained yet" in rows["PPO 10M"]
     assert "`random` agent" in rows["random actions"]
     assert "| PPO 40M | 91.6 / 234.63 / 98.85 / 169.68 / 49 | not trained yet |" in text
+    # A documented variant of the paper's hyperparameters follows its algorithm's rows, named as such.
+    variant = "covrl only: `a2c-nsteps32-500k` (500k steps; not the paper's hyperparameters, see models/README.md)"
+    assert variant in rows and "not trained yet" not in rows[variant]
+    assert "not trained yet" in rows["A2C 500k"]  # Table 1's own A2C is not in this folder
