@@ -20,6 +20,7 @@ repository's root, never in an install.
 from __future__ import annotations
 
 import ast
+import tomllib
 from collections import defaultdict
 from pathlib import Path
 from typing import NamedTuple
@@ -43,8 +44,12 @@ ALLOWED: dict[str, set[str]] = {
 }
 #: packages that reach a simulator only through the protocol (a local simulator is a process).
 NEVER_SIMULATOR = ("agents", "evaluation", "trainer")
-#: the folders installed as ``covrl.<folder>`` (pyproject.toml's package-dir).
-INSTALLED_FOLDERS = ("rules", "protocol", "sim_server", "agents", "evaluation", "trainer", "benchmarks")
+#: the folders installed as ``covrl.<folder>``, read from pyproject.toml's package-dir.
+INSTALLED_FOLDERS = tuple(
+    name.removeprefix("covrl.")
+    for name in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    if name != "covrl"
+)
 
 
 class Import(NamedTuple):
