@@ -129,11 +129,12 @@ def _train(rows: list[dict[str, Any]]) -> list[str]:
             f"n_steps {params['n_steps']}, batch {params['batch_size']}, epochs {params['n_epochs']}",
             _int(r["remote"]["fps"]), _int(r["in_process"]["fps"]), _ratio(r["ratios"]["fps"]),
             _int(r["remote"]["rollout_fps"]), _int(r["in_process"]["rollout_fps"]), _ratio(r["ratios"]["rollout_fps"]),
-            *_overlap_cells(r),
+            *_way_cells(r, "overlap", f" ({r['groups']})"), *_way_cells(r, "lookahead"),
         ])  # fmt: skip
     header = ["setting", "envs", "PPO", "remote fps", "in-process fps", "ratio",
               "remote rollout fps", "in-process rollout fps", "ratio",
-              *(["overlapped fps (groups)", "ratio", "overlapped rollout fps", "ratio"] if "overlap" in rows[0] else [])]  # fmt: skip
+              *(["overlapped fps (groups)", "ratio", "overlapped rollout fps", "ratio"] if "overlap" in rows[0] else []),
+              *(["lookahead fps", "ratio", "lookahead rollout fps", "ratio"] if "lookahead" in rows[0] else [])]  # fmt: skip
     first = rows[0]
     return [
         "## PPO training (Stable-Baselines3)",
@@ -147,19 +148,21 @@ def _train(rows: list[dict[str, Any]]) -> list[str]:
         f"{first['timesteps'] // first['hyperparams']['n_steps'] // first['n_envs']} rollouts per run, "
         f"medians over {first['remote']['repeats']} runs, remote and in-process alternating. "
         "*overlapped*: through Zenoh with the overlapped collector (`trainer/overlap.py`), the "
-        "environments in the groups shown, one session each.",
+        "environments in the groups shown, one session each. *lookahead*: through Zenoh, each step "
+        "answered from the simulator's previous reply, which predicts it for every action "
+        "(`protocol/lookahead.py`, PROTOCOL.md 4.7), while its request is in flight.",
         "",
         *_table(header, body),
         "",
     ]
 
 
-def _overlap_cells(row: dict[str, Any]) -> list[str]:
-    if "overlap" not in row:
+def _way_cells(row: dict[str, Any], kind: str, note: str = "") -> list[str]:
+    """fps, ratio, rollout fps, ratio of one way of collecting (``overlap``, ``lookahead``), if it ran."""
+    if kind not in row:
         return []
-    overlap, ratios = row["overlap"], row["overlap_ratios"]
-    return [f"{_int(overlap['fps'])} ({row['groups']})", _ratio(ratios["fps"]),
-            _int(overlap["rollout_fps"]), _ratio(ratios["rollout_fps"])]  # fmt: skip
+    way, ratios = row[kind], row[f"{kind}_ratios"]
+    return [f"{_int(way['fps'])}{note}", _ratio(ratios["fps"]), _int(way["rollout_fps"]), _ratio(ratios["rollout_fps"])]
 
 
 def _gym(rows: list[dict[str, Any]]) -> list[str]:

@@ -57,12 +57,13 @@ def evaluate(suites: dict[str, Any]) -> list[dict[str, Any]]:
             _check(f"PPO fps ({setting} setting): remote / in-process", ">= 0.9x",
                    row and row["ratios"]["fps"], at_least=0.9)  # fmt: skip
         )
-    for setting, bound in (("paper", 0.8), ("throughput", 1.0)):  # issue 15: the overlapped collector
-        row = _train_row(suites, setting)
-        targets.append(
-            _check(f"PPO fps ({setting} setting): overlapped remote / in-process", f">= {bound}x",
-                   row and row.get("overlap_ratios", {}).get("fps"), at_least=bound)  # fmt: skip
-        )
+    for way, name in (("overlap", "overlapped"), ("lookahead", "lookahead")):  # issue 15: the second core
+        for setting, bound in (("paper", 0.8), ("throughput", 1.0)):
+            row = _train_row(suites, setting)
+            targets.append(
+                _check(f"PPO fps ({setting} setting): {name} remote / in-process", f">= {bound}x",
+                       row and row.get(f"{way}_ratios", {}).get("fps"), at_least=bound)  # fmt: skip
+            )
     make_vec = next((r for r in suites.get("gym", []) if r["kind"] == "make_vec"), None)
     targets.append(
         _check("16 envs: gymnasium.make_vec / RemoteVecEnv env-steps/s", ">= 0.9x",

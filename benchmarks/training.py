@@ -15,7 +15,9 @@ old way), ``overlap`` (through Zenoh with the overlapped collector of :mod:`covr
 the environments in :data:`OVERLAP_GROUPS` groups, one
 :class:`~covrl.trainer.eager_vec_env.EagerRemoteVecEnv` (one session) each, so that the simulator
 steps one group while the policy acts for the other; with one environment only the
-bookkeeping overlaps) and ``in_process``.
+bookkeeping overlaps), ``lookahead`` (through Zenoh, each step answered from the previous reply's
+lookahead while its request is in flight, :mod:`covrl.protocol.lookahead`: the simulator
+computes while the policy runs, for one environment too) and ``in_process``.
 
 Torch runs on one thread, as ``covrl train`` does by default. ``fps`` is SB3's: timesteps over
 the whole ``learn`` (rollouts and gradient updates); ``rollout_fps`` counts only the time
@@ -87,17 +89,19 @@ def hyperparams_of(setting: str, quick: bool) -> tuple[int, dict[str, Any]]:
     return n_envs, params
 
 
-def time_ppo(client: Any, n_envs: int, params: dict[str, Any], rollouts: int, groups: int | None = None) -> dict[str, float]:
+def time_ppo(client: Any, n_envs: int, params: dict[str, Any], rollouts: int, groups: int | None = None,
+             lookahead: bool = False) -> dict[str, float]:
     """Train PPO for ``rollouts`` rollouts on a fresh RemoteVecEnv over ``client``; time it.
 
     :param client: a :class:`SimClient` or an :class:`InProcessClient`
     :param groups: collect with the overlapped collector over this many groups (one
         EagerRemoteVecEnv each); ``None``: one RemoteVecEnv and SB3's own loop
+    :param lookahead: the RemoteVecEnv answers steps from the simulator's lookaheads (``groups`` None)
     :return: ``{"fps", "rollout_fps"}``
     """
     cls = algorithm_class("ppo")
     if groups is None:
-        env = RemoteVecEnv(n_envs, client=client, obstacles=OBSTACLES, seed=0)
+        env = RemoteVecEnv(n_envs, client=client, obstacles=OBSTACLES, seed=0, lookahead=lookahead)
     else:
         cls = overlapped_class(cls)
         env = split_groups(n_envs, groups, lambda share, offset: EagerRemoteVecEnv(share, client=client, obstacles=OBSTACLES, seed=offset))
@@ -116,8 +120,9 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
 
     :param quick: tiny rollouts, one repeat (a smoke run, not for the report)
     :return: one result per setting: ``{"setting", "n_envs", "hyperparams", "groups", "remote",
-        "overlap", "in_process", "ratios", "overlap_ratios"}`` (medians over repeats of ``fps``
-        and ``rollout_fps``; ``ratios`` are remote over in-process, ``overlap_ratios`` overlap over in-process)
+        "overlap", "lookahead", "in_process", "ratios", "overlap_ratios", "lookahead_ratios"}``
+        (medians over repeats of ``fps`` and ``rollout_fps``; ``ratios`` are remote over
+        in-process, ``overlap_ratios`` overlap over in-process, ``lookahead_ratios`` lookahead over in-process)
     """
     if "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(1)  # as covrl train does: the simulator needs the other core
@@ -130,12 +135,12 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         time_ppo(clients["in_process"], 1, hyperparams_of("paper", quick=True)[1], 1)  # warm torch up
         for setting in SETTINGS:
             n_envs, params = hyperparams_of(setting, quick)
-            kinds = {"remote": (clients["remote"], None), "overlap": (clients["remote"], OVERLAP_GROUPS[setting]),
-                     "in_process": (clients["in_process"], None)}  # fmt: skip
+            kinds = {"remote": (clients["remote"], None, False), "overlap": (clients["remote"], OVERLAP_GROUPS[setting], False),
+                     "lookahead": (clients["remote"], None, True), "in_process": (clients["in_process"], None, False)}  # fmt: skip
             runs: dict[str, list[dict[str, float]]] = {kind: [] for kind in kinds}
             for _ in range(repeats):
-                for kind, (client, groups) in kinds.items():
-                    runs[kind].append(time_ppo(client, n_envs, params, rollouts, groups))
+                for kind, (client, groups, lookahead) in kinds.items():
+                    runs[kind].append(time_ppo(client, n_envs, params, rollouts, groups, lookahead))
             result: dict[str, Any] = {
                 "setting": setting,
                 "n_envs": n_envs,
@@ -147,7 +152,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
             for kind, timings in runs.items():
                 result[kind] = {key: median([t[key] for t in timings]) for key in ("fps", "rollout_fps")}
                 result[kind]["repeats"] = len(timings)
-            for name, kind in (("ratios", "remote"), ("overlap_ratios", "overlap")):
+            for name, kind in (("ratios", "remote"), ("overlap_ratios", "overlap"), ("lookahead_ratios", "lookahead")):
                 result[name] = {key: result[kind][key] / result["in_process"][key] for key in ("fps", "rollout_fps")}
             results.append(result)
     return results

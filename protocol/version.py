@@ -7,10 +7,11 @@ import re
 from covrl.protocol.errors import ProtocolError
 
 # The protocol version this implementation speaks.
-PROTOCOL_VERSION: str = "1.3.0"
+PROTOCOL_VERSION: str = "1.4.0"
 
-# Every capability flag defined by protocol 1.0 (a simulator lists the ones it supports).
-CAPABILITIES: tuple[str, ...] = ("autoreset", "scenarios", "seeding", "stream", "action_mask")
+# Every capability flag the protocol defines (a simulator lists the ones it supports): those of
+# 1.0, and ``lookahead`` (1.4).
+CAPABILITIES: tuple[str, ...] = ("autoreset", "scenarios", "seeding", "stream", "action_mask", "lookahead")
 
 _VERSION_RE = re.compile(r"(0|[1-9][0-9]*)\.(0|[1-9][0-9]*)\.(0|[1-9][0-9]*)")
 

@@ -32,6 +32,8 @@ class WorldSettings:
     :param autoreset: environments reset themselves when an episode ends.
     :param completable: random layouts are redrawn until every free cell is coverable.
     :param initial_coverage: ``"start"`` covers the start cell at reset (the paper), ``"window"`` its 3x3 window.
+    :param lookahead: every reset and step reply also carries what the next step would give for
+        each action (PROTOCOL.md 4.7); needs ``autoreset``.
     """
 
     width: int = 9
@@ -46,6 +48,7 @@ class WorldSettings:
     autoreset: bool = True
     completable: bool = False
     initial_coverage: str = "start"
+    lookahead: bool = False
 
     @classmethod
     def from_dict(cls, data: object, max_envs: int = 1024) -> "WorldSettings":
@@ -100,9 +103,12 @@ class WorldSettings:
         _int_in("max_steps", self.max_steps, 1, MAX_EPISODE_STEPS)
         if self.seed is not None:
             _int_in("seed", self.seed, 0, MAX_SEED)
-        for name in ("autoreset", "completable"):
+        for name in ("autoreset", "completable", "lookahead"):
             if not isinstance(getattr(self, name), bool):
                 raise _invalid(f"{name} must be true or false, got {getattr(self, name)!r:.60}")
+        if self.lookahead and not self.autoreset:
+            raise _invalid("lookahead needs autoreset true (a reply's lookahead stops at the end of an episode); "
+                           "leave autoreset at its default or lookahead false")
         # Names are checked to be strings before any lookup: a list or map from the wire is
         # unhashable (a dict lookup would raise TypeError), an Array has no truth value.
         if not isinstance(self.observation, str) or self.observation not in observations:

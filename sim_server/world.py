@@ -123,6 +123,7 @@ class CoverageWorld:
         self._env_cells = np.arange(n) * ((h + 2) * (w + 2))  # flat index of each env's [0, 0]
         self.obstacles = np.zeros((n, h, w), dtype=bool)  # the truth; only frames use it
         self.seen_obstacles = np.zeros((n, h, w), dtype=bool)  # obstacles a ray has met
+        self._visited = np.zeros((n, h, w), dtype=bool)  # cells the robot stood on this episode
         self._ray_memory = np.full((n, h, w, 8), -1, dtype=np.int8)  # -1: cell not sensed this episode
         self._new_episode_moves = _fresh_move_memory(w, h)
         self._move_memory = np.empty((n, h, w, 4), dtype=np.int8)  # [env, y, x, action]: _FREE, ...
@@ -147,7 +148,8 @@ class CoverageWorld:
 
         :param seed: re-seed the layout generator first (same seed, same layouts).
         :return: the ``reset`` reply of PROTOCOL.md 4.3: ``obs``, ``info`` (position, covered,
-            collided, coverable, scenario list, action_mask) and ``index``.
+            collided, coverable, scenario list, action_mask) and ``index``; with the
+            ``lookahead`` setting also ``lookahead`` (:meth:`lookahead`).
         :raises ProtocolError: ``bad_request`` when ``index`` names no environment of the session.
         """
         if seed is not None:
@@ -156,11 +158,14 @@ class CoverageWorld:
         index = self._check_index(index)
         for i in index:
             self._start_episode(int(i), self._draw_scenario())
-        return {
+        reply = {
             "obs": self._observation.build(self, index),
             "info": {**self._info(index), "coverable": self.coverable[index], "scenario": self._scenario_dicts(index)},
             "index": index.astype(np.int32),
         }
+        if self.settings.lookahead:
+            reply["lookahead"] = self.lookahead()
+        return reply
 
     def _check_index(self, index: list[int] | np.ndarray | None) -> np.ndarray:
         if index is None:
@@ -193,6 +198,7 @@ class CoverageWorld:
         self._ray_memory[i] = -1
         self._move_memory[i] = self._new_episode_moves
         self.seen_obstacles[i] = False
+        self._visited[i] = False
         self._covered_padded[i] = False
         if self.settings.initial_coverage == "window":
             self._covered_padded[i, y : y + 3, x : x + 3] = self._free_padded[i, y : y + 3, x : x + 3]
@@ -215,11 +221,60 @@ class CoverageWorld:
 
         :param actions: integer array of shape ``(num_envs,)``, values in 0..3.
         :return: the ``step`` reply of PROTOCOL.md 4.4: ``obs``, ``reward``, ``terminated``,
-            ``truncated``, ``info`` (position, covered, collided, action_mask), ``final`` and ``reset``.
+            ``truncated``, ``info`` (position, covered, collided, action_mask), ``final`` and ``reset``;
+            with the ``lookahead`` setting also ``lookahead`` (:meth:`lookahead`).
         :raises ProtocolError: ``wrong_action_count``, ``invalid_action`` or ``needs_reset``;
             the world is unchanged then.
         """
         actions = self._check_actions(actions)
+        reply, completed = self._advance(actions)
+        done = (reply["terminated"] | reply["truncated"]).nonzero()[0]
+        if done.size:
+            reply["final"] = self._final(done, reply["obs"][done], completed[done])
+            if self.settings.autoreset:
+                reply["reset"] = self._autoreset(done, reply)
+            else:
+                self.ended[done] = True
+        if self.settings.lookahead:
+            reply["lookahead"] = self.lookahead()
+        return reply
+
+    def lookahead(self) -> dict:
+        """What the next step would return for each action, every environment alike (PROTOCOL.md 4.7).
+
+        Entry ``[a, i]`` of each array is what a step would give environment ``i`` for action
+        ``a``: the step reply's ``obs``, ``reward``, ``terminated``, ``truncated`` and ``info``
+        fields, as they would be before an autoreset (for a branch that ends the episode, its last
+        state). The world is left as it was; only the per-episode memories of ray readings and
+        move outcomes (which a later step would fill with the same values) keep what was swept.
+
+        :return: ``{"obs": (4, N, *obs_shape), "reward", "terminated", "truncated": (4, N),
+            "info": {"position": (4, N, 2), "covered", "collided": (4, N), "action_mask": (4, N, 4)}}``
+        """
+        saved = [(array, array.copy()) for array in self._branch_state()]
+        total_steps = self.total_steps
+        branches = []
+        for action in range(len(MOVES)):
+            branches.append(self._advance(np.full(self.num_envs, action, dtype=np.int64))[0])
+            for array, copy in saved:
+                np.copyto(array, copy)
+        self.total_steps = total_steps
+        lookahead = {key: np.stack([b[key] for b in branches]) for key in ("obs", "reward", "terminated", "truncated")}
+        lookahead["info"] = {key: np.stack([b["info"][key] for b in branches]) for key in branches[0]["info"]}
+        return lookahead
+
+    def _branch_state(self) -> tuple[np.ndarray, ...]:
+        """Every array a step changes, besides the memories of what was swept (restored in place:
+        the flat views of the padded grids stay valid)."""
+        return (self.position, self.sensors, self.covered, self._covered_padded, self.steps, self.episode_return,
+                self.collided, self.last_reward, self.last_done, self.seen_obstacles, self._visited)
+
+    def _advance(self, actions: np.ndarray) -> tuple[dict, np.ndarray]:
+        """Step every environment with checked ``actions``; no episode is ended or reset here.
+
+        :return: the step reply with ``final`` and ``reset`` still null, and which environments
+            completed their coverage.
+        """
         n = self.num_envs
 
         # Moves: off-grid moves stay put; the rest are swept through pymunk (once per episode).
@@ -257,8 +312,7 @@ class CoverageWorld:
         terminated = collided | completed
         truncated = ~terminated & (self.steps >= self.settings.max_steps)
         self.last_reward[:] = reward  # copies: resets below must not touch the reply's arrays
-        ended = terminated | truncated
-        self.last_done[:] = ended
+        self.last_done[:] = terminated | truncated
 
         reply = {
             "obs": self._observation.build(self, self._env_index),
@@ -269,14 +323,7 @@ class CoverageWorld:
             "final": None,
             "reset": None,
         }
-        done = ended.nonzero()[0]
-        if done.size:
-            reply["final"] = self._final(done, reply["obs"][done], completed[done])
-            if self.settings.autoreset:
-                reply["reset"] = self._autoreset(done, reply)
-            else:
-                self.ended[done] = True
-        return reply
+        return reply, completed
 
     def _check_actions(self, actions: list | np.ndarray) -> np.ndarray:
         """The actions of a step as int64, checked in the order of PROTOCOL.md 4.4:
@@ -324,15 +371,16 @@ class CoverageWorld:
             return
         x, y = self.position[index, 0], self.position[index, 1]
         readings = self._ray_memory[index, y, x]
-        first = (readings[:, 0] < 0).nonzero()[0]  # first visit of the cell this episode
-        if not first.size:
-            self.sensors[index] = readings
-            return  # cells already sensed: their obstacles are already in seen_obstacles
-        for k, i, cx, cy in zip(first.tolist(), index[first].tolist(), x[first].tolist(), y[first].tolist()):
+        unsensed = (readings[:, 0] < 0).nonzero()[0]  # cells whose rays were never cast this episode
+        for k, i, cx, cy in zip(unsensed.tolist(), index[unsensed].tolist(), x[unsensed].tolist(), y[unsensed].tolist()):
             physics = self._physics[i]
             physics.place_robot(cx, cy)
             readings[k] = self._ray_memory[i, cy, cx] = physics.sense()
         self.sensors[index] = readings
+        first = (~self._visited[index, y, x]).nonzero()[0]  # first visit of the cell this episode
+        if not first.size:
+            return  # cells already visited: their obstacles are already in seen_obstacles
+        self._visited[index[first], y[first], x[first]] = True
         # Remember obstacles the rays met (for memory-based observations and the stream).
         hit_env, hit_ray = np.nonzero(readings[first] == 1)
         if hit_env.size:

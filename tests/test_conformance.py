@@ -106,7 +106,7 @@ def test_covrl_simulator_passes_every_check(sim_server: tuple[str, str]) -> None
     results = run_conformance(endpoint, sim_id=sim_id)
     assert all_passed(results), failures(results)
     names = {r.name for r in results if not r.skipped}
-    assert {"world_rules", "autoreset", "seeding", "scenarios", "stream", "error_too_large"} <= names
+    assert {"world_rules", "autoreset", "seeding", "scenarios", "stream", "lookahead", "error_too_large"} <= names
 
 
 def test_minimal_sim_passes_every_check(minimal_sim: tuple[str, str]) -> None:
@@ -114,8 +114,8 @@ def test_minimal_sim_passes_every_check(minimal_sim: tuple[str, str]) -> None:
     results = run_conformance(endpoint, sim_id=sim_id)
     assert all_passed(results), failures(results)
     skipped = {r.name for r in results if r.skipped}
-    # stream: capability not listed; limit_reached: 64 sessions are too many to fill.
-    assert skipped == {"stream", "error_limit_reached"}, f"unexpected skips: {skipped}"
+    # stream, lookahead: capabilities not listed; limit_reached: 64 sessions are too many to fill.
+    assert skipped == {"stream", "lookahead", "lookahead_needs_autoreset", "error_limit_reached"}, f"unexpected skips: {skipped}"
 
 
 @pytest.mark.parametrize("simulator", ["covrl", "minimal"])
@@ -153,7 +153,7 @@ def test_conformance_command_exits_0_and_lists_the_checks(minimal_sim: tuple[str
     assert any(line.startswith("PASS error_invalid_action: ") for line in lines)
     assert any(line.startswith("SKIP stream: ") for line in lines)
     assert not any(line.startswith("FAIL") for line in lines)
-    assert re.fullmatch(r"\d+ passed, 0 failed, 2 skipped", lines[-1]), lines[-1]
+    assert re.fullmatch(r"\d+ passed, 0 failed, 4 skipped", lines[-1]), lines[-1]
 
 
 def test_conformance_command_reports_a_missing_simulator(minimal_sim: tuple[str, str]) -> None:
@@ -351,7 +351,7 @@ def test_an_exception_inside_a_check_fails_that_check_alone() -> None:
 def test_a_1_2_simulator_works_with_this_client_and_suite() -> None:
     """Wire compatibility (PROTOCOL.md section 9): the example simulator announcing protocol
     1.2.0 completes this client's handshake, trains-style steps, and passes the suite."""
-    assert PROTOCOL_VERSION == "1.3.0"
+    assert PROTOCOL_VERSION == "1.4.0"
     with serve_minimal_variant(PROTOCOL_VERSION="1.2.0") as (endpoint, sim_id):
         with SimClient(endpoint, sim_id=sim_id) as client:
             assert client.hello["protocol"] == "1.2.0"

@@ -82,9 +82,9 @@ def test_op_from_rpc_key():
 # -- versions --------------------------------------------------------------------------------
 
 def test_protocol_version_and_capabilities():
-    assert PROTOCOL_VERSION == "1.3.0"
-    assert parse_version(PROTOCOL_VERSION) == (1, 3, 0)
-    assert CAPABILITIES == ("autoreset", "scenarios", "seeding", "stream", "action_mask")
+    assert PROTOCOL_VERSION == "1.4.0"
+    assert parse_version(PROTOCOL_VERSION) == (1, 4, 0)
+    assert CAPABILITIES == ("autoreset", "scenarios", "seeding", "stream", "action_mask", "lookahead")
 
 
 @pytest.mark.parametrize(

@@ -108,6 +108,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True,
                         help="overlapped rollouts: the simulator steps one group of environments while the policy "
                         "acts for another, the same training as the synchronous loop (default: on; --no-overlap: off)")
+    parser.add_argument("--lookahead", action="store_true",
+                        help="answer each step from the simulator's previous reply, which predicts the next step "
+                        "for every action (protocol 1.4), and send it without waiting: the simulator steps while "
+                        "the policy runs, for one environment too; the same training; replaces --overlap")
     parser.add_argument("--eval-scenarios", metavar="FILE",
                         help="evaluate the policy on these layouts every --eval-every steps, as covrl eval does "
                         "(eval/* in TensorBoard), and keep the best model as best_model.zip")
@@ -294,5 +298,6 @@ def main(args: argparse.Namespace) -> int:
             eval_scenarios=args.eval_scenarios,
             eval_every=args.eval_every,
             overlap=args.overlap,
+            lookahead=args.lookahead,
         ),
     )

@@ -257,6 +257,7 @@ def open_simulators(
     timeout: float = 5.0,
     verbose: int = 1,
     overlap: bool = False,
+    lookahead: bool = False,
 ) -> Simulators:
     """
     Start a local simulator (when neither ``connect`` nor ``zenoh_config`` says where simulators
@@ -273,6 +274,8 @@ def open_simulators(
     :param timeout: seconds to wait for each simulator to appear.
     :param overlap: split the environments into groups (:func:`covrl.trainer.overlap.overlap_groups`,
         one session per group and simulator) for overlapped rollouts; False: one RemoteVecEnv.
+    :param lookahead: one RemoteVecEnv whose steps are answered from the simulators' lookaheads
+        (:mod:`covrl.protocol.lookahead`); takes the place of ``overlap``.
     :return: everything opened (the caller closes it).
     :raises UsageError: ``n_envs`` is fewer than the simulators.
     :raises protocol.errors.SimulatorUnreachable: when a simulator is not found.
@@ -292,9 +295,12 @@ def open_simulators(
             raise UsageError(f"--n-envs {n_envs} is fewer than the {len(clients)} simulators to use")
         settings, observation = simulator_settings(env_kwargs), env_kwargs.get("observation", "paper")
 
+        overlap = overlap and not lookahead
+
         def make_env(share: int, offset: int) -> VecEnv:  # environments offset.. of the run
             seed = None if settings["seed"] is None else settings["seed"] + offset
-            remote = (EagerRemoteVecEnv if overlap else RemoteVecEnv)(share, clients=clients, **{**settings, "seed": seed})
+            vec_class = EagerRemoteVecEnv if overlap else RemoteVecEnv
+            remote = vec_class(share, clients=clients, **{**settings, "seed": seed}, lookahead=lookahead)
             return RobotMemoryVecEnv(remote, observation) if observation in ("paper", *AGENT_SIDE_OBSERVATIONS) else remote
 
         env = split_groups(n_envs, overlap_groups(n_envs, len(clients)), make_env) if overlap else make_env(n_envs, 0)
@@ -347,6 +353,7 @@ def run_training(
     eval_scenarios: str | Path | None = None,
     eval_every: int | None = None,
     overlap: bool = True,
+    lookahead: bool = False,
 ) -> TrainResult:
     """
     Train PPO or A2C on the coverage task (the paper's setup by default) and save the results.
@@ -391,6 +398,8 @@ def run_training(
     :param overlap: overlapped rollouts (:mod:`covrl.trainer.overlap`: the simulator steps one group of
         environments while the policy acts for another; the same training as SB3's loop); False:
         SB3's synchronous loop.
+    :param lookahead: steps answered from the simulators' lookaheads while their requests are in
+        flight (:mod:`covrl.protocol.lookahead`, protocol 1.4); the same training; takes the place of ``overlap``.
     :return: where things went and the statistics of the last 100 episodes.
     :raises UsageError: invalid or contradictory arguments.
     :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved; with
@@ -465,7 +474,7 @@ def run_training(
     with contextlib.ExitStack() as stack:
         # 2. The simulators (a local child process unless one was named) and 3. the environments.
         def open_sims(timeout: float = 5.0) -> Simulators:
-            return open_simulators(connect, sim_ids, all_sims, zenoh_config, n_envs, env_kwargs, timeout, verbose, overlap)
+            return open_simulators(connect, sim_ids, all_sims, zenoh_config, n_envs, env_kwargs, timeout, verbose, overlap, lookahead)
 
         sims = open_sims()
         stack.callback(lambda: sims.close())  # the current ones, after any reconnect

@@ -25,6 +25,7 @@ from covrl.agents.memory import AGENT_SIDE_OBSERVATIONS, RobotMemory
 from covrl.agents.spaces import to_gym_space
 from covrl.protocol.client import RemoteSession, SimClient
 from covrl.protocol.errors import ProtocolError
+from covrl.protocol.lookahead import LookaheadSession, create_lookahead_session
 from covrl.protocol.presets import check_presets
 from covrl.rules.observation import PAPER_RAYS
 from covrl.trainer.memory import check_paper_space, setting
@@ -70,6 +71,10 @@ class RemoteVecEnv(VecEnv):
     :param clients: several open clients, one per simulator, to spread the environments over.
     :param completable: redraw random layouts until every free cell is coverable.
     :param initial_coverage: ``"start"`` (the paper) or ``"window"``.
+    :param lookahead: answer each step that ends no episode from the previous reply's lookahead
+        and send it without waiting (:mod:`covrl.protocol.lookahead`): the simulator computes
+        while the policy runs. Same observations, rewards and infos as without; needs
+        simulators that list the ``lookahead`` capability (protocol 1.4).
     """
 
     def __init__(
@@ -89,6 +94,7 @@ class RemoteVecEnv(VecEnv):
         clients: Sequence[SimClient] | None = None,
         completable: bool = False,
         initial_coverage: str = "start",
+        lookahead: bool = False,
     ) -> None:
         self.settings = env_settings(
             obstacles, seed, width, height, scenarios, observation, reward, max_steps, completable, initial_coverage
@@ -102,14 +108,18 @@ class RemoteVecEnv(VecEnv):
                 self._owned_clients.append(client)
             clients = [client]
         self.clients = list(clients)
-        self.sessions: list[RemoteSession] = []
+        self.sessions: list[RemoteSession | LookaheadSession] = []
         self.offsets: list[int] = []
         self._pool: ThreadPoolExecutor | None = None
         try:
             offset = 0
             for sim_client, share in zip(self.clients, split_envs(n_envs, len(self.clients))):
                 check_presets(sim_client, self.settings)
-                self.sessions.append(sim_client.create(**self._session_settings(offset), num_envs=share, autoreset=True))
+                if lookahead:
+                    session = create_lookahead_session(sim_client, **self._session_settings(offset), num_envs=share)
+                else:
+                    session = sim_client.create(**self._session_settings(offset), num_envs=share, autoreset=True)
+                self.sessions.append(session)
                 self.offsets.append(offset)
                 offset += share
         except BaseException:
@@ -257,7 +267,7 @@ class RemoteVecEnv(VecEnv):
             settings["scenarios"] = scenarios[start:] + scenarios[:start]
         return settings
 
-    def _map(self, request: Callable[[RemoteSession, Any], dict], args: list[Any]) -> list[dict]:
+    def _map(self, request: Callable[[Any, Any], dict], args: list[Any]) -> list[dict]:
         """Run ``request(session, arg)`` for every session, concurrently when there are several."""
         if self._pool is None:
             return [request(session, arg) for session, arg in zip(self.sessions, args)]

@@ -16,7 +16,7 @@ from pathlib import Path
 import zenoh
 
 from covrl.protocol.conformance import (
-    close, create, discovery, errors, hello, liveliness, reset, status, step, stream, wire, world,
+    close, create, discovery, errors, hello, liveliness, lookahead, reset, status, step, stream, wire, world,
 )
 from covrl.protocol.conformance.checks import CheckFailed, CheckResult, CheckSkipped
 from covrl.protocol.conformance.harness import Harness
@@ -52,6 +52,8 @@ CHECKS: tuple[tuple[str, Check], ...] = (
     ("seeding", world.check_seeding),
     ("rejected_step_changes_nothing", step.check_rejected_step_changes_nothing),
     ("scenarios", world.check_scenarios),
+    ("lookahead", lookahead.check_lookahead),
+    ("lookahead_needs_autoreset", lookahead.check_lookahead_needs_autoreset),
     ("unknown_fields_ignored", wire.check_unknown_fields_ignored),
     ("ok_reply_key", wire.check_ok_reply_key),
     ("status", status.check_status),
