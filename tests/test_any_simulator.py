@@ -24,7 +24,7 @@ from typing import Any, Iterator
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, SimProcess, free_port, unique_id
+from conftest import REPO_ROOT, SimProcess, covrl_in_process, free_port, unique_id
 from covrl.agents.batch import PolicyAgent
 from covrl.agents.checkpoints import read_settings
 from covrl.cli import main as covrl
@@ -232,6 +232,17 @@ def test_a_preset_the_simulator_lacks_is_named_before_any_session_is_created(sim
         with pytest.raises(ProtocolError, match=rf"simulator {sim_id} has no observation preset 'egocentric': it offers paper"):
             RemoteVecEnv(2, client=client, observation="egocentric")
         assert client.status()["load"]["sessions"] == 0
+
+
+def test_lookahead_on_a_simulator_without_the_capability_is_refused_before_any_session(sims, tmp_path, capfd):
+    endpoint, sim_id = sims["minimal"]
+    with SimClient(endpoint, sim_id=sim_id) as client:
+        with pytest.raises(ValueError, match=rf"simulator {sim_id} does not list the 'lookahead' capability"):
+            RemoteVecEnv(2, client=client, lookahead=True)
+        assert client.status()["load"]["sessions"] == 0
+    code, _, err = covrl_in_process(capfd, "train", "--algo", "ppo", "--steps", "64", "--connect", endpoint, "--sim", sim_id,
+                                    "--lookahead", "--out", str(tmp_path / "run"))
+    assert code == 2 and "does not list the 'lookahead' capability" in err
 
 
 def test_covrl_train_connects_to_several_endpoints_in_one_session_and_trains_over_both_simulators(sims, tmp_path):
