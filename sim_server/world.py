@@ -251,23 +251,38 @@ class CoverageWorld:
         :return: ``{"obs": (4, N, *obs_shape), "reward", "terminated", "truncated": (4, N),
             "info": {"position": (4, N, 2), "covered", "collided": (4, N), "action_mask": (4, N, 4)}}``
         """
-        saved = [(array, array.copy()) for array in self._branch_state()]
-        total_steps = self.total_steps
-        branches = []
-        for action in range(len(MOVES)):
-            branches.append(self._advance(np.full(self.num_envs, action, dtype=np.int64))[0])
-            for array, copy in saved:
-                np.copyto(array, copy)
-        self.total_steps = total_steps
-        lookahead = {key: np.stack([b[key] for b in branches]) for key in ("obs", "reward", "terminated", "truncated")}
-        lookahead["info"] = {key: np.stack([b["info"][key] for b in branches]) for key in branches[0]["info"]}
+        k, n = len(MOVES), self.num_envs
+        branches = self._branches(k)
+        reply = branches._advance(np.repeat(np.arange(k, dtype=np.int64), n))[0]
+        # What the branches swept is what later steps would sweep: keep it (-1, unknown, is the least value).
+        for memory in ("_ray_memory", "_move_memory"):
+            np.max(getattr(branches, memory).reshape(k, *getattr(self, memory).shape), axis=0, out=getattr(self, memory))
+        split = lambda value: value.reshape(k, n, *value.shape[1:])  # noqa: E731  [a * n + i] -> [a, i]
+        lookahead = {key: split(reply[key]) for key in ("obs", "reward", "terminated", "truncated")}
+        lookahead["info"] = {key: split(value) for key, value in reply["info"].items()}
         return lookahead
 
-    def _branch_state(self) -> tuple[np.ndarray, ...]:
-        """Every array a step changes, besides the memories of what was swept (restored in place:
-        the flat views of the padded grids stay valid)."""
-        return (self.position, self.sensors, self.covered, self._covered_padded, self.steps, self.episode_return,
-                self.collided, self.last_reward, self.last_done, self.seen_obstacles, self._visited)
+    # The per-environment arrays a step reads or changes.
+    _ENV_STATE = ("position", "sensors", "covered", "coverable", "steps", "episode_return", "collided", "last_reward",
+                  "last_done", "seen_obstacles", "_visited", "_ray_memory", "_move_memory", "_free_padded", "_covered_padded")
+
+    def _branches(self, k: int) -> CoverageWorld:
+        """A world of ``k`` copies of these environments (copy ``j`` holds environments ``j*N .. j*N+N-1``),
+        sharing their physics: one batched step of it computes ``k`` branches for the price of
+        about one step (with few environments NumPy's cost is per call, not per element)."""
+        branches = object.__new__(CoverageWorld)
+        branches.settings, branches._observation, branches._reward = self.settings, self._observation, self._reward
+        branches.num_envs = k * self.num_envs
+        branches._physics = self._physics * k
+        branches._env_index = np.arange(branches.num_envs)
+        for name in self._ENV_STATE:
+            setattr(branches, name, np.concatenate([getattr(self, name)] * k))
+        branches._free_flat = branches._free_padded.reshape(-1)
+        branches._covered_flat = branches._covered_padded.reshape(-1)
+        branches._window_offsets = self._window_offsets
+        branches._env_cells = np.arange(branches.num_envs) * self._free_padded[0].size
+        branches.total_steps = 0
+        return branches
 
     def _advance(self, actions: np.ndarray) -> tuple[dict, np.ndarray]:
         """Step every environment with checked ``actions``; no episode is ended or reset here.
