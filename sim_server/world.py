@@ -257,9 +257,11 @@ class CoverageWorld:
         # What the branches swept is what later steps would sweep: keep it (-1, unknown, is the least value).
         for memory in ("_ray_memory", "_move_memory"):
             np.max(getattr(branches, memory).reshape(k, *getattr(self, memory).shape), axis=0, out=getattr(self, memory))
-        split = lambda value: value.reshape(k, n, *value.shape[1:])  # noqa: E731  [a * n + i] -> [a, i]
-        lookahead = {key: split(reply[key]) for key in ("obs", "reward", "terminated", "truncated")}
-        lookahead["info"] = {key: split(value) for key, value in reply["info"].items()}
+        def by_action(value: np.ndarray) -> np.ndarray:  # entry [a * n + i] -> [a, i]
+            return value.reshape(k, n, *value.shape[1:])
+
+        lookahead = {key: by_action(reply[key]) for key in ("obs", "reward", "terminated", "truncated")}
+        lookahead["info"] = {key: by_action(value) for key, value in reply["info"].items()}
         return lookahead
 
     # The per-environment arrays a step reads or changes.
