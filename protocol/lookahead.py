@@ -25,8 +25,8 @@ import numpy as np
 
 from covrl.protocol.client import PendingReply, RemoteSession
 
-# The fields of a step reply that a lookahead predicts (and their info keys follow them).
-_PREDICTED = ("obs", "reward", "terminated", "truncated")
+# The fields of a step reply that a lookahead predicts, besides its info map (PROTOCOL.md 4.7).
+PREDICTED_FIELDS = ("obs", "reward", "terminated", "truncated")
 
 
 class LookaheadSession:
@@ -88,7 +88,7 @@ class LookaheadSession:
         self.answered_ahead += 1
         self._pending = self.session.step_send(actions)
         chosen = (actions, self._envs)
-        reply: dict[str, Any] = {key: ahead[key][chosen] for key in _PREDICTED}
+        reply: dict[str, Any] = {key: ahead[key][chosen] for key in PREDICTED_FIELDS}
         reply["info"] = {key: value[chosen] for key, value in ahead["info"].items()}
         reply["final"] = reply["reset"] = None
         return reply

@@ -12,8 +12,7 @@ import numpy as np
 
 from covrl.protocol.conformance.checks import CheckFailed, expect
 from covrl.protocol.conformance.harness import Harness, random_actions
-
-_PREDICTED = ("obs", "reward", "terminated", "truncated")
+from covrl.protocol.lookahead import PREDICTED_FIELDS
 
 
 def check_lookahead(h: Harness) -> str:
@@ -68,7 +67,7 @@ def _lookahead(reply: dict[str, Any], n: int, what: str) -> dict[str, Any]:
     ahead = reply.get("lookahead")
     if not isinstance(ahead, dict) or not isinstance(ahead.get("info"), dict):
         raise CheckFailed(f"{what} has no lookahead map (the session was created with lookahead true)")
-    for key in _PREDICTED:
+    for key in PREDICTED_FIELDS:
         shape = np.shape(ahead.get(key))
         expect(shape[:2] == (4, n), f"{what}: lookahead {key} has shape {list(shape)}, expected [4, {n}, ...]")
     for key, value in ahead["info"].items():
