@@ -184,15 +184,18 @@ def _gym(rows: list[dict[str, Any]]) -> list[str]:
 def _update(rows: list[dict[str, Any]]) -> list[str]:
     body = [[r["variant"], str(r["minibatches"]), f"{r['ms_per_minibatch']:.2f}", _ratio(r["speedup"])] for r in rows]
     return [
-        "## The PPO update, by optimizer",
+        "## The PPO update, by optimizer and loss",
         "",
         "One `PPO.train()` with the paper's Table 2 (batch 64, 10 epochs) on one filled rollout "
         "buffer of 2048 steps (16 environments x 128), from the same parameters each time. "
         "*for-loop*: SB3's default Adam; *foreach*: Adam's multi-tensor form; *fused*: Adam's "
         "fused kernel, covrl's default (same parameters within float rounding, "
-        f"`tests/test_fused_adam.py`). Medians over {rows[0]['repeats']} repeats, in alternation.",
+        "`tests/test_fused_adam.py`); *fused + compiled loss*: also the minibatch loss compiled by "
+        "`torch.compile` (`trainer/compiled_update.py`, what `covrl train` runs when 100k steps or more "
+        "are left; the same parameters within float rounding, `tests/test_compiled_update.py`; compiled "
+        f"before timing). Medians over {rows[0]['repeats']} repeats, in alternation.",
         "",
-        *_table(["Adam", "minibatches", "ms per minibatch", "speed-up"], body),
+        *_table(["update", "minibatches", "ms per minibatch", "speed-up"], body),
         "",
     ]
 

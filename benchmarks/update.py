@@ -7,9 +7,12 @@ steps, in this process) and times ``PPO.train()`` on it, per minibatch, with:
 
 - ``for-loop``: SB3's default ``torch.optim.Adam`` (one small kernel per operation per tensor);
 - ``foreach``: Adam's multi-tensor implementation;
-- ``fused``: Adam's fused kernel (covrl's default, :func:`covrl.trainer.hyperparams.model_kwargs`).
+- ``fused``: Adam's fused kernel (covrl's default, :func:`covrl.trainer.hyperparams.model_kwargs`);
+- ``fused + compiled loss``: the fused kernel and the minibatch loss compiled by ``torch.compile``
+  (:mod:`covrl.trainer.compiled_update`, what ``covrl train`` runs for long PPO runs).
 
-The three give the same parameters within float rounding (``tests/test_fused_adam.py``).
+All give the same parameters within float rounding (``tests/test_fused_adam.py``,
+``tests/test_compiled_update.py``); the compiled loss is compiled in the warm-up, before timing.
 Each variant is timed on the same buffer from the same initial parameters, in alternation.
 """
 
@@ -25,18 +28,22 @@ import torch
 from covrl.agents.checkpoints import algorithm_class
 from covrl.benchmarks.timing import median
 from covrl.sim_server.in_process import InProcessClient
+from covrl.trainer.compiled_update import compiled_update_class
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
 from covrl.trainer.vec_env import RemoteVecEnv
 
-VARIANTS: dict[str, dict[str, Any]] = {
-    "for-loop": {"fused": False, "foreach": False},
-    "foreach": {"fused": False, "foreach": True},
-    "fused": {"fused": True},
+# name: (Adam's keyword arguments, compiled loss)
+VARIANTS: dict[str, tuple[dict[str, Any], bool]] = {
+    "for-loop": ({"fused": False, "foreach": False}, False),
+    "foreach": ({"fused": False, "foreach": True}, False),
+    "fused": ({"fused": True}, False),
+    "fused + compiled loss": ({"fused": True}, True),
 }
 
 
-def _time_update(model: Any, start: dict[str, Any], optimizer_kwargs: dict[str, Any]) -> float:
+def _time_update(model: Any, start: dict[str, Any], variant: tuple[dict[str, Any], bool]) -> float:
     """Seconds of one ``model.train()`` on the filled buffer, from parameters ``start``."""
+    optimizer_kwargs, model.compile_update = variant
     model.policy.load_state_dict(start)
     model.policy.optimizer = torch.optim.Adam(model.policy.parameters(), lr=model.learning_rate, **optimizer_kwargs)
     began = time.perf_counter()
@@ -57,7 +64,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     params = resolve_hyperparams("ppo", overrides=overrides)
     env = RemoteVecEnv(16, client=InProcessClient(), obstacles=5, seed=0)
     try:
-        model = algorithm_class("ppo")("MlpPolicy", env, seed=0, device="cpu", verbose=0, **model_kwargs(params))
+        model = compiled_update_class(algorithm_class("ppo"))("MlpPolicy", env, seed=0, device="cpu", verbose=0, **model_kwargs(params))
         model.learn(total_timesteps=16 * 128)  # fills the rollout buffer (and updates once)
     finally:
         env.close()
@@ -65,10 +72,11 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     minibatches = params["n_epochs"] * (16 * 128 // params["batch_size"])
     repeats = 1 if quick else 5
     seconds: dict[str, list[float]] = {name: [] for name in VARIANTS}
-    _time_update(model, start, VARIANTS["for-loop"])  # warm-up
+    for variant in (VARIANTS["for-loop"], VARIANTS["fused + compiled loss"]):  # warm-up; compiles the loss
+        _time_update(model, start, variant)
     for _ in range(repeats):
-        for name, optimizer_kwargs in VARIANTS.items():
-            seconds[name].append(_time_update(model, start, optimizer_kwargs))
+        for name, variant in VARIANTS.items():
+            seconds[name].append(_time_update(model, start, variant))
     base = median(seconds["for-loop"])
     return [
         {

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
 
 from covrl.agents.checkpoints import algorithm_class, read_settings, renamed_objects, run_dir_of, save_checkpoint
@@ -45,6 +46,7 @@ from covrl.trainer.callbacks import (
     paper_milestones,
     step_checkpoint_name,
 )
+from covrl.trainer.compiled_update import CompiledPPOUpdate, compiled_update_class, worth_compiling
 from covrl.trainer.eager_vec_env import EagerRemoteVecEnv
 from covrl.trainer.grouped_vec_env import split_groups
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
@@ -354,6 +356,7 @@ def run_training(
     eval_every: int | None = None,
     overlap: bool = True,
     lookahead: bool = False,
+    compile_update: bool | None = None,
 ) -> TrainResult:
     """
     Train PPO or A2C on the coverage task (the paper's setup by default) and save the results.
@@ -400,6 +403,9 @@ def run_training(
         SB3's synchronous loop.
     :param lookahead: steps answered from the simulators' lookaheads while their requests are in
         flight (:mod:`covrl.protocol.lookahead`, protocol 1.4); the same training; takes the place of ``overlap``.
+    :param compile_update: PPO's minibatch loss compiled by ``torch.compile``
+        (:mod:`covrl.trainer.compiled_update`: the same update, faster); False: SB3's ``train()``;
+        ``None``: compile when at least 100k steps are left (compiling takes seconds).
     :return: where things went and the statistics of the last 100 episodes.
     :raises UsageError: invalid or contradictory arguments.
     :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved; with
@@ -486,6 +492,8 @@ def run_training(
 
         # 3. The model.
         cls = overlapped_class(algorithm_class(algo))  # SB3's own loop on an ungrouped env (--no-overlap)
+        if issubclass(cls, PPO):
+            cls = compiled_update_class(cls)
         if resume is not None:
             model = load_on(cls, resume, sims.env, device)
             if seed is not None:
@@ -494,6 +502,8 @@ def run_training(
             # A copy: SB3 writes into policy_kwargs (A2C adds its optimizer class), settings stay JSON.
             model = cls("MlpPolicy", sims.env, seed=seed, device=device, verbose=0, **model_kwargs(hyperparams))
         run_dir.mkdir(parents=True, exist_ok=True)
+        if isinstance(model, CompiledPPOUpdate):
+            model.compile_update = worth_compiling(steps - model.num_timesteps) if compile_update is None else compile_update
         model.set_logger(training_logger(run_dir, verbose))
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
 

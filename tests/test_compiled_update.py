@@ -1,0 +1,145 @@
+"""The compiled PPO update (trainer/compiled_update.py) is SB3's update: same seed, same data, same parameters.
+
+Each pair trains twice from the same seed on the same layouts in this process: once with SB3's
+``PPO.train()``, once with the compiled loss. Rollouts depend on the parameters, so after three
+updates the two runs agree only if every update did; the random generators must end in the
+same state too (the compiled update draws SB3's minibatch permutations, no more, no fewer).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.logger import Logger
+
+from covrl.sim_server.in_process import InProcessClient
+from covrl.trainer import compiled_update
+from covrl.trainer.compiled_update import CompiledPPOUpdate, compiled_update_class, worth_compiling
+from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
+from covrl.trainer.overlap import OverlappedA2C, OverlappedPPO
+from covrl.trainer.vec_env import RemoteVecEnv
+
+SMALL = ["n_steps=64", "batch_size=32", "n_epochs=3"]
+
+
+class _Recorder(Logger):
+    """SB3's logger keeping every ``record`` (the train/ values of the last update)."""
+
+    def __init__(self) -> None:
+        super().__init__(folder=None, output_formats=[])
+        self.last: dict[str, Any] = {}
+
+    def record(self, key: str, value: Any, exclude: Any = None) -> None:
+        self.last[key] = value
+
+
+def _train(cls: type, overrides: list[str], compile_update: bool = True) -> tuple[Any, dict[str, np.ndarray], _Recorder, Any]:
+    np.random.seed(1)
+    torch.manual_seed(0)
+    env = RemoteVecEnv(2, client=InProcessClient(), obstacles=3, seed=7)
+    try:
+        kwargs = model_kwargs(resolve_hyperparams("ppo", overrides=SMALL + overrides))
+        model = cls("MlpPolicy", env, seed=3, device="cpu", verbose=0, **kwargs)
+        model.compile_update = compile_update
+        logger = _Recorder()
+        model.set_logger(logger)
+        model.learn(total_timesteps=2 * 64 * 3)
+        params = {k: v.detach().clone().numpy() for k, v in model.policy.state_dict().items()}
+    finally:
+        env.close()
+    return model, params, logger, (np.random.get_state()[1].copy(), torch.get_rng_state().clone())
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        [],  # Table 2, but for the buffer's size
+        # every other branch: a last minibatch of another size, early stops in the second or third epoch
+        ["normalize_advantage=true", "clip_range_vf=0.1", "batch_size=48", "target_kl=3e-5"],
+    ],
+    ids=["table2", "every-option"],
+)
+def test_compiled_update_gives_sb3s_parameters(overrides: list[str]) -> None:
+    compiled_cls = compiled_update_class(OverlappedPPO)
+    sb3, sb3_params, sb3_log, sb3_rng = _train(OverlappedPPO, overrides)
+    compiled, params, log, rng = _train(compiled_cls, overrides)
+    assert compiled.compiles_update() and not isinstance(sb3, CompiledPPOUpdate)
+    switched_off = _train(compiled_cls, overrides, compile_update=False)[1]
+    for key in switched_off:  # compile_update=False is SB3's train() itself
+        np.testing.assert_array_equal(switched_off[key], sb3_params[key], err_msg=key)
+    assert compiled._n_updates == sb3._n_updates
+    if "target_kl=3e-5" in overrides:
+        assert 3 < sb3._n_updates < 9, "no early stop after the first epoch: the target_kl branch went untested"
+    assert not compiled_update._eager_fallback, "the loss was not compiled"
+    for key in params:
+        np.testing.assert_allclose(params[key], sb3_params[key], rtol=1e-4, atol=1e-5, err_msg=key)
+    np.testing.assert_array_equal(rng[0], sb3_rng[0])  # the same permutations drawn
+    assert torch.equal(rng[1], sb3_rng[1])
+    for key, value in sb3_log.last.items():
+        if key.startswith("train/") and isinstance(value, float):
+            assert log.last[key] == pytest.approx(value, rel=1e-3, abs=1e-6), key
+
+
+def test_training_changes_the_parameters() -> None:
+    """The comparison above would prove nothing if the updates did not move anything."""
+    env = RemoteVecEnv(2, client=InProcessClient(), obstacles=3, seed=7)
+    try:
+        model = compiled_update_class(OverlappedPPO)(
+            "MlpPolicy", env, seed=3, device="cpu", verbose=0, **model_kwargs(resolve_hyperparams("ppo", overrides=SMALL))
+        )
+        before = {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+        model.learn(total_timesteps=2 * 64 * 2)
+        assert model.compiles_update()
+        moved = max(float((v - before[k]).abs().max()) for k, v in model.policy.state_dict().items())
+    finally:
+        env.close()
+    assert moved > 1e-3
+
+
+def test_covrl_train_compiles_long_runs_only() -> None:
+    """Compiling takes seconds: a short run (a smoke test, a demo) does not pay for it."""
+    assert worth_compiling(40_000_000) and not worth_compiling(10_000)
+
+
+def test_compiled_update_is_for_ppo_only() -> None:
+    with pytest.raises(ValueError, match="not a PPO"):
+        compiled_update_class(OverlappedA2C)
+    assert compiled_update_class(compiled_update_class(PPO)) is compiled_update_class(PPO)
+
+
+_NO_COMPILER = """
+import warnings, torch
+from covrl.sim_server.in_process import InProcessClient
+from covrl.trainer.compiled_update import compiled_update_class
+from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
+from covrl.trainer.overlap import OverlappedPPO
+torch.set_num_threads(1)
+from covrl.trainer.vec_env import RemoteVecEnv
+env = RemoteVecEnv(2, client=InProcessClient(), obstacles=0, seed=0)
+kwargs = model_kwargs(resolve_hyperparams("ppo", overrides=["n_steps=32", "batch_size=32", "n_epochs=1"]))
+model = compiled_update_class(OverlappedPPO)("MlpPolicy", env, seed=0, device="cpu", **kwargs)
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    model.learn(total_timesteps=128)
+print("WARNINGS", [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)])
+print("STEPS", model.num_timesteps)
+"""
+
+
+def test_without_a_cxx_compiler_the_update_runs_eagerly_after_a_warning(tmp_path: Any) -> None:
+    """A machine without g++ still trains: one warning that says what to install, then the eager loss."""
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"), "TORCHINDUCTOR_FX_GRAPH_CACHE": "0",
+           "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")}  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", _NO_COMPILER], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    warned = [line for line in done.stdout.splitlines() if line.startswith("WARNINGS")]
+    assert warned and "could not compile" in warned[0] and "g++" in warned[0], done.stdout + done.stderr[-2000:]
+    assert warned[0].count("could not compile") == 1
+    assert "STEPS 128" in done.stdout
