@@ -20,7 +20,8 @@ from covrl.protocol.client import SimClient
 from covrl.trainer import RemoteCoverageEnv, RemoteVecEnv
 from covrl.trainer.callbacks import CoverageStatsCallback, MilestoneCheckpointCallback, paper_milestones
 from covrl.trainer.hyperparams import HyperparamError, default_hyperparams, parse_value, resolve_hyperparams
-from covrl.trainer.train import resumed_seed
+from covrl.sim_server.in_process import InProcessClient
+from covrl.trainer.train import layout_seed, resumed_seed
 from covrl.trainer.vec_env import split_envs
 
 
@@ -280,3 +281,21 @@ def test_a_resumed_run_keeps_its_seed_also_from_an_older_checkpoint():
     assert resumed_seed({"seed": None, "env": {"seed": 0}}, None) == 0  # written before the top-level seed was kept
     assert resumed_seed({"seed": None, "env": {"seed": None}}, None) is None  # a run with random seeds stays so
     assert resumed_seed({"seed": 1, "env": {"seed": 1}}, 7) == 7  # --seed on the resume wins
+
+
+def test_a_resumed_run_draws_new_layouts_and_the_same_ones_from_the_same_checkpoint():
+    assert layout_seed(3, 0) == 3  # a run that starts uses its own seed
+    later = layout_seed(3, 1536)
+    assert later != 3 and later == layout_seed(3, 1536)  # not the start's sequence again; reproducible
+    assert len({layout_seed(3, steps) for steps in (1536, 3072, 40_000_000)} | {layout_seed(4, 1536)}) == 4
+    assert 0 <= later < 2**31
+    assert layout_seed(None, 1536) is None  # random layouts stay random
+    layouts = []
+    for seed in (3, later, later):
+        env = RemoteVecEnv(2, client=InProcessClient(), obstacles=5, seed=seed)
+        try:
+            env.reset()
+            layouts.append([scenario["obstacles"] for scenario in env.scenarios])
+        finally:
+            env.close()
+    assert layouts[1] != layouts[0] and layouts[1] == layouts[2]

@@ -480,8 +480,12 @@ def run_training(
     with contextlib.ExitStack() as stack:
         # 2. The simulators (a local child process unless one was named) and 3. the environments.
         def open_sims(timeout: float = 5.0) -> Simulators:
-            return open_simulators(connect, sim_ids, all_sims, zenoh_config, n_envs, env_kwargs, timeout, verbose, overlap, lookahead)
+            # Layouts drawn afresh from where the run is (not the start's sequence again after a resume or reconnect).
+            steps_done = model.num_timesteps if model is not None else int(stored["num_timesteps"]) if resume else 0
+            layouts = {**env_kwargs, "seed": layout_seed(env_kwargs["seed"], steps_done)}
+            return open_simulators(connect, sim_ids, all_sims, zenoh_config, n_envs, layouts, timeout, verbose, overlap, lookahead)
 
+        model: Any = None
         sims = open_sims()
         stack.callback(lambda: sims.close())  # the current ones, after any reconnect
         n_envs = sims.env.num_envs
@@ -629,6 +633,22 @@ def check_not_env_settings(overrides: list[str] | tuple[str, ...]) -> None:
             raise UsageError(
                 f"--set {pair}: {key.strip()} is not a hyperparameter; use {_ENV_OPTIONS[key.strip()]} {value.strip()}"
             )
+
+
+def layout_seed(seed: int | None, steps_done: int) -> int | None:
+    """
+    The seed of the environments opened when a run has ``steps_done`` steps behind it.
+
+    A run that starts uses its own seed; one resumed (or reconnected) at step ``n`` gets a seed
+    derived from the run's seed and ``n``, so that it draws new layouts rather than the start's
+    sequence once more, and a run resumed from the same checkpoint draws the same ones.
+
+    :param seed: the run's seed (``None``: random layouts, then ``None``).
+    :param steps_done: the model's step count when the environments open.
+    """
+    if seed is None or steps_done == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, steps_done]).generate_state(1)[0] % 2**31)
 
 
 def resumed_seed(stored: dict[str, Any], seed: int | None) -> int | None:
