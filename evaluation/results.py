@@ -164,6 +164,20 @@ def _matched(rows: tuple[PaperRow, ...], table: int, models: list[ModelInfo]) ->
     return pairs
 
 
+def _absent(row: PaperRow | None, models: list[ModelInfo]) -> str:
+    """What the covrl cell of a paper row without a model of its own says: a variant of the same
+    algorithm, setting and step count when there is one (it has its own row below), else that
+    nothing was trained yet."""
+    if row is None or row.algo is None or row.steps is None:
+        return "not trained yet"
+    trained = row.obstacles if row.trained_obstacles is None else row.trained_obstacles
+    variants = [m.name for m in _paper_models(models, row.algo, trained)
+                if not m.name.startswith("paper-") and abs(m.steps - row.steps) <= 0.01 * row.steps]  # fmt: skip
+    if not variants:
+        return "not trained yet"
+    return f"not trained with the paper's hyperparameters; a variant: `{variants[0]}` (its row below)"
+
+
 def _trained_in(model: ModelInfo | None) -> str:
     if model is None:
         return "-"
@@ -194,7 +208,7 @@ def _training_table(table: int, models: list[ModelInfo], out: Path) -> str:
     for row, model in _matched(TRAINING_ROWS, table, models):
         paper = f"{row.numbers[0]:.2f} / {row.numbers[1]:.2f}" if row is not None else "-"
         if model is None:
-            ours, name = "not trained yet", "-"
+            ours, name = _absent(row, models), "-"
         else:
             name = f"`{model.name}`"
             ours = ("not recorded" if not model.training
@@ -223,7 +237,7 @@ def _evaluation_table(table: int, models: list[ModelInfo], by_agent: dict[str, S
             summary, name = None, "-"
         else:
             summary, name = by_agent.get(f"{model.name} (sampled)"), f"`{model.name}`"
-        ours = "not trained yet" if summary is None else (
+        ours = _absent(row, models) if summary is None else (
             f"{summary.success:g} / {summary.mean_steps:.2f} / {summary.coverage:.2f} / {summary.redundancy:.2f} / "
             f"{'-' if summary.best is None else summary.best}"
         )

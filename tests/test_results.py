@@ -45,4 +45,6 @@ def test_results_tables_for_every_set(tmp_path):
     # A documented variant of the paper's hyperparameters follows its algorithm's rows, named as such.
     variant = "covrl only: `a2c-nsteps32-500k` (500k steps; not the paper's hyperparameters, see models/README.md)"
     assert variant in rows and "not trained yet" not in rows[variant]
-    assert "not trained yet" in rows["A2C 500k"]  # Table 1's own A2C is not in this folder
+    # Table 1's own A2C is not in this folder: its row points at the variant of the same step count.
+    assert "not trained with the paper's hyperparameters; a variant: `a2c-nsteps32-500k`" in rows["A2C 500k"]
+    assert "not trained yet" in rows["A2C 300k"]  # no variant at 300k
