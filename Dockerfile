@@ -30,6 +30,15 @@ ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 RUN pip install --index-url "$TORCH_INDEX_URL" "torch==$TORCH_VERSION"
 
+# A C++ compiler and Python's headers for torch.compile (PPO's compiled update, trainer/compiled_update.py);
+# without them the update runs eagerly after a warning.
+RUN missing=""; command -v g++ >/dev/null 2>&1 || missing="g++"; \
+    python -c "import os, sysconfig; raise SystemExit(not os.path.exists(sysconfig.get_paths()['include'] + '/Python.h'))" \
+        || missing="$missing python3-dev"; \
+    if [ -n "$missing" ]; then \
+        apt-get update && apt-get install -y --no-install-recommends $missing && rm -rf /var/lib/apt/lists/*; \
+    fi
+
 WORKDIR /opt/covrl
 COPY . .
 RUN pip install ".[train]" && rm -rf build *.egg-info

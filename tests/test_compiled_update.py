@@ -9,6 +9,7 @@ same state too (the compiled update draws SB3's minibatch permutations, no more,
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from typing import Any
@@ -57,6 +58,12 @@ def _train(cls: type, overrides: list[str], compile_update: bool = True) -> tupl
     return model, params, logger, (np.random.get_state()[1].copy(), torch.get_rng_state().clone())
 
 
+needs_cxx = pytest.mark.skipif(
+    shutil.which(os.environ.get("CXX", "g++")) is None, reason="no C++ compiler here: torch.compile cannot run"
+)
+
+
+@needs_cxx
 @pytest.mark.parametrize(
     "overrides",
     [
