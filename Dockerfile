@@ -31,7 +31,7 @@ ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 RUN pip install --index-url "$TORCH_INDEX_URL" "torch==$TORCH_VERSION"
 
 # A C++ compiler and Python's headers for torch.compile (PPO's compiled update, trainer/compiled_update.py);
-# without them the update runs eagerly after a warning.
+# without them SB3's own update runs, after a warning.
 RUN missing=""; command -v g++ >/dev/null 2>&1 || missing="g++"; \
     python -c "import os, sysconfig; raise SystemExit(not os.path.exists(sysconfig.get_paths()['include'] + '/Python.h'))" \
         || missing="$missing python3-dev"; \

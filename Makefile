@@ -17,11 +17,11 @@ install: $(VENV)/.installed
 # setuptools notes that an editable install maps folders (covrl.trainer is ./trainer): covrl imports
 # only names under covrl, so the note does not apply and is silenced.
 # torch.compile (PPO's compiled update) needs a C++ compiler: installed here when apt-get can,
-# else PPO's update runs eagerly (the same update, slower) and says so.
+# else PPO runs SB3's own update (the same update, slower) and says so.
 $(VENV)/.installed: pyproject.toml
 	@command -v g++ >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
 		&& apt-get install -y --no-install-recommends g++ >/dev/null; } \
-		|| echo "note: no C++ compiler (apt-get install g++): PPO's update will run eagerly, without torch.compile"
+		|| echo "note: no C++ compiler (apt-get install g++): PPO's update will run uncompiled"
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install --quiet -e '.[train,test]'

@@ -190,9 +190,9 @@ def _update(rows: list[dict[str, Any]]) -> list[str]:
         "buffer of 2048 steps (16 environments x 128), from the same parameters each time. "
         "*for-loop*: SB3's default Adam; *foreach*: Adam's multi-tensor form; *fused*: Adam's "
         "fused kernel, covrl's default (same parameters within float rounding, "
-        "`tests/test_fused_adam.py`); *fused + compiled loss*: also the minibatch loss compiled by "
-        "`torch.compile` (`trainer/compiled_update.py`, what `covrl train` runs when 100k steps or more "
-        "are left; the same parameters within float rounding, `tests/test_compiled_update.py`; compiled "
+        "`tests/test_fused_adam.py`); *compiled step*: each minibatch step (loss, gradient, clipping, "
+        "Adam) compiled by `torch.compile` (`trainer/compiled_update.py`, what `covrl train` runs when "
+        "300k steps or more are left; the same parameters within float rounding, `tests/test_compiled_update.py`; compiled "
         f"before timing). Medians over {rows[0]['repeats']} repeats, in alternation.",
         "",
         *_table(["update", "minibatches", "ms per minibatch", "speed-up"], body),

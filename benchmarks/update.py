@@ -8,11 +8,11 @@ steps, in this process) and times ``PPO.train()`` on it, per minibatch, with:
 - ``for-loop``: SB3's default ``torch.optim.Adam`` (one small kernel per operation per tensor);
 - ``foreach``: Adam's multi-tensor implementation;
 - ``fused``: Adam's fused kernel (covrl's default, :func:`covrl.trainer.hyperparams.model_kwargs`);
-- ``fused + compiled loss``: the fused kernel and the minibatch loss compiled by ``torch.compile``
-  (:mod:`covrl.trainer.compiled_update`, what ``covrl train`` runs for long PPO runs).
+- ``compiled step``: each minibatch step (loss, gradient, clipping, Adam's arithmetic) compiled
+  by ``torch.compile`` (:mod:`covrl.trainer.compiled_update`, what ``covrl train`` runs for long PPO runs).
 
 All give the same parameters within float rounding (``tests/test_fused_adam.py``,
-``tests/test_compiled_update.py``); the compiled loss is compiled in the warm-up, before timing.
+``tests/test_compiled_update.py``); the step is compiled in the warm-up, before timing.
 Each variant is timed on the same buffer from the same initial parameters, in alternation.
 """
 
@@ -32,12 +32,12 @@ from covrl.trainer.compiled_update import compiled_update_class
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
 from covrl.trainer.vec_env import RemoteVecEnv
 
-# name: (Adam's keyword arguments, compiled loss)
+# name: (Adam's keyword arguments, compiled step)
 VARIANTS: dict[str, tuple[dict[str, Any], bool]] = {
     "for-loop": ({"fused": False, "foreach": False}, False),
     "foreach": ({"fused": False, "foreach": True}, False),
     "fused": ({"fused": True}, False),
-    "fused + compiled loss": ({"fused": True}, True),
+    "compiled step": ({"fused": True}, True),
 }
 
 
@@ -72,7 +72,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     minibatches = params["n_epochs"] * (16 * 128 // params["batch_size"])
     repeats = 1 if quick else 5
     seconds: dict[str, list[float]] = {name: [] for name in VARIANTS}
-    for variant in (VARIANTS["for-loop"], VARIANTS["fused + compiled loss"]):  # warm-up; compiles the loss
+    for variant in (VARIANTS["for-loop"], VARIANTS["compiled step"]):  # warm-up; compiles the loss
         _time_update(model, start, variant)
     for _ in range(repeats):
         for name, variant in VARIANTS.items():

@@ -1,9 +1,10 @@
 """The compiled PPO update (trainer/compiled_update.py) is SB3's update: same seed, same data, same parameters.
 
-Each pair trains twice from the same seed on the same layouts in this process: once with SB3's
-``PPO.train()``, once with the compiled loss. Rollouts depend on the parameters, so after three
-updates the two runs agree only if every update did; the random generators must end in the
-same state too (the compiled update draws SB3's minibatch permutations, no more, no fewer).
+Each case trains from the same seed on the same layouts in this process: with SB3's
+``PPO.train()``, with the compiled minibatch step, and with the step switched off. Rollouts
+depend on the parameters, so after three updates the runs agree only if every update did; the
+random generators must end in the same state too (the compiled update draws SB3's minibatch
+permutations, no more, no fewer), and so must Adam's state, which checkpoints carry.
 """
 
 from __future__ import annotations
@@ -65,15 +66,19 @@ needs_cxx = pytest.mark.skipif(
 
 @needs_cxx
 @pytest.mark.parametrize(
-    "overrides",
+    "overrides, backend",
     [
-        [],  # Table 2, but for the buffer's size
-        # every other branch: a last minibatch of another size, early stops in the second or third epoch
-        ["normalize_advantage=true", "clip_range_vf=0.1", "batch_size=48", "target_kl=3e-5"],
+        ([], "inductor"),  # Table 2 (but for the buffer's size), compiled as covrl train compiles it
+        # Every other branch: a last minibatch of another size, early stops in the second or third
+        # epoch. Traced into the same graph but not code-generated (inductor's C++ compile of a
+        # second graph would add half a minute to the suite).
+        (["normalize_advantage=true", "clip_range_vf=0.1", "batch_size=48", "target_kl=3e-5"], "aot_eager"),
     ],
     ids=["table2", "every-option"],
 )
-def test_compiled_update_gives_sb3s_parameters(overrides: list[str]) -> None:
+def test_compiled_update_gives_sb3s_parameters(overrides: list[str], backend: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(compiled_update, "_BACKEND", backend)
+    monkeypatch.setattr(compiled_update, "_compiled_step", None)
     compiled_cls = compiled_update_class(OverlappedPPO)
     sb3, sb3_params, sb3_log, sb3_rng = _train(OverlappedPPO, overrides)
     compiled, params, log, rng = _train(compiled_cls, overrides)
@@ -84,9 +89,15 @@ def test_compiled_update_gives_sb3s_parameters(overrides: list[str]) -> None:
     assert compiled._n_updates == sb3._n_updates
     if "target_kl=3e-5" in overrides:
         assert 3 < sb3._n_updates < 9, "no early stop after the first epoch: the target_kl branch went untested"
-    assert not compiled_update._eager_fallback, "the loss was not compiled"
+    assert not compiled_update._cannot_compile, "the update was not compiled"
     for key in params:
         np.testing.assert_allclose(params[key], sb3_params[key], rtol=1e-4, atol=1e-5, err_msg=key)
+    adam, sb3_adam = compiled.policy.optimizer.state_dict()["state"], sb3.policy.optimizer.state_dict()["state"]
+    assert adam.keys() == sb3_adam.keys() and len(adam) == len(params)
+    for index, state in adam.items():
+        assert float(state["step"]) == float(sb3_adam[index]["step"])
+        for moment in ("exp_avg", "exp_avg_sq"):
+            np.testing.assert_allclose(state[moment], sb3_adam[index][moment], rtol=1e-3, atol=1e-7, err_msg=f"{index} {moment}")
     np.testing.assert_array_equal(rng[0], sb3_rng[0])  # the same permutations drawn
     assert torch.equal(rng[1], sb3_rng[1])
     for key, value in sb3_log.last.items():
@@ -140,8 +151,8 @@ print("STEPS", model.num_timesteps)
 """
 
 
-def test_without_a_cxx_compiler_the_update_runs_eagerly_after_a_warning(tmp_path: Any) -> None:
-    """A machine without g++ still trains: one warning that says what to install, then the eager loss."""
+def test_without_a_cxx_compiler_training_goes_on_with_sb3s_update_after_a_warning(tmp_path: Any) -> None:
+    """A machine without g++ still trains: one warning that says what to install, then SB3's update."""
     env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"), "TORCHINDUCTOR_FX_GRAPH_CACHE": "0",
            "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")}  # fmt: skip
     done = subprocess.run([sys.executable, "-c", _NO_COMPILER], env=env, capture_output=True, text=True, timeout=300)

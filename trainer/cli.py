@@ -113,10 +113,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "for every action (protocol 1.4), and send it without waiting: the simulator steps while "
                         "the policy runs, for one environment too; the same training; replaces --overlap")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
-                        help="PPO: compile the minibatch loss with torch.compile, the same update about 1.7x faster "
-                        "with the paper's batch of 64, after seconds of compiling (needs a C++ compiler; without one "
-                        "the update runs eagerly after a warning) (default: when 100k steps or more are left; "
-                        "--no-compile: SB3's own update)")
+                        help="PPO: compile each minibatch step (loss, gradient, clipping, Adam) with torch.compile, "
+                        "the same update about 3.5x faster with the paper's batch of 64, after up to a minute of "
+                        "compiling (needs a C++ compiler; without one SB3's update runs after a warning) (default: "
+                        "when 300k steps or more are left; --no-compile: SB3's own update)")
     parser.add_argument("--eval-scenarios", metavar="FILE",
                         help="evaluate the policy on these layouts every --eval-every steps, as covrl eval does "
                         "(eval/* in TensorBoard), and keep the best model as best_model.zip")

@@ -1,29 +1,31 @@
-"""PPO's update with its minibatch loss compiled by ``torch.compile``: the same update, fewer operations.
+"""PPO's update with each minibatch step compiled by ``torch.compile``: the same update, one kernel call.
 
 With the paper's Table 2 (batch 64, 10 epochs, 64-64 networks) SB3's ``PPO.train()`` takes 320
-minibatch steps per rollout of 2048, each a few dozen operations on tensors of 64 rows, and
-the time goes to torch's per-operation overhead (about 12 us for a 64 x 11 ``Linear``), not to
-arithmetic. :class:`CompiledPPOUpdate` runs the same update with two changes of *how*, none of
-*what*:
+minibatch steps per rollout of 2048, each about a hundred operations on tensors of 64 rows
+(the forward pass, the loss, the backward pass, gradient clipping, Adam), and the time goes to
+torch's per-operation overhead (about 12 us for a 64 x 11 ``Linear``), not to arithmetic.
+:class:`CompiledPPOUpdate` runs the same update with two changes of *how*, none of *what*:
 
-- the minibatch's forward pass and loss (SB3's ``evaluate_actions``, the clipped surrogate, the
-  value and entropy terms, the logged statistics) are one function compiled by ``torch.compile``,
-  so the forward and the backward pass each run as a few fused kernels;
+- one minibatch step (SB3's loss: ``evaluate_actions``, the clipped surrogate, the value and
+  entropy terms; its gradient by ``torch.func.grad``; ``clip_grad_norm_``; Adam's step on the
+  optimizer's own state tensors, in place) is one function compiled by ``torch.compile``;
 - the rollout buffer becomes tensors once per update, and each minibatch is an index into them,
   instead of six numpy-to-torch copies per minibatch.
 
 The minibatches are SB3's: one ``np.random.permutation`` per epoch, drawn where SB3 draws it,
-split in order; the buffer is flattened in place as SB3's ``RolloutBuffer.get`` does. Gradient
-clipping, the optimizer step, the learning-rate and clip-range schedules, ``target_kl``'s early
-stop and the logged values are SB3's. So from the same parameters and buffer the update gives
-the same parameters within float rounding (``tests/test_compiled_update.py``), and the random
-generators end in the same state.
+split in order; the buffer is flattened in place as SB3's ``RolloutBuffer.get`` does. The
+learning-rate and clip-range schedules, the norm clipping, Adam's arithmetic (the bias
+corrections of torch's implementation), ``target_kl``'s early stop (a minibatch over the limit
+leaves parameters and optimizer state untouched, then the update stops) and the logged values
+are SB3's and torch's. So from the same parameters and buffer the update gives the same
+parameters and Adam state within float rounding (``tests/test_compiled_update.py``), the
+random generators end in the same state, and checkpoints are SB3's.
 
-Only set-ups whose loss this module writes out are compiled: a discrete action space and SB3's
-flattening feature extractor (covrl's observations). Anything else (another action space, a
-feature extractor such as ``frontier_distance``, MaskablePPO) runs SB3's own ``train()``. When
-``torch.compile`` cannot run here (it needs a C++ compiler), the first update says so in a
-warning and the same loss runs eagerly, still without the per-minibatch copies.
+Only set-ups this module writes out are compiled: a discrete action space, SB3's flattening
+feature extractor (covrl's observations) and torch's Adam without weight decay, AMSGrad or
+``maximize`` (SB3's default optimizer). Anything else (another action space or optimizer, a
+feature extractor such as ``frontier_distance``, MaskablePPO) runs SB3's own ``train()``, and so
+does every update after ``torch.compile`` failed here (it needs a C++ compiler), after a warning.
 """
 
 from __future__ import annotations
@@ -39,8 +41,18 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.utils import explained_variance
 
-# Indices of the statistics the loss returns beside it (one row per minibatch).
+# Indices of the statistics a minibatch step returns (one row per minibatch).
 _PG_LOSS, _VALUE_LOSS, _ENTROPY_LOSS, _CLIP_FRACTION, _APPROX_KL = range(5)
+
+# Compiling the step takes about 50 s here the first time (6 s from torch's on-disk cache), and
+# then saves about 2.8 ms per minibatch of 64 with Table 2, 0.9 s per 2048 steps: it pays after
+# some 120k steps. ``covrl train`` compiles by default when at least this many steps are left.
+COMPILE_MIN_STEPS = 300_000
+
+
+def worth_compiling(steps_to_go: int) -> bool:
+    """Whether a run with ``steps_to_go`` steps left gains from compiling (``covrl train``'s default)."""
+    return steps_to_go >= COMPILE_MIN_STEPS
 
 
 def ppo_minibatch_loss(
@@ -66,7 +78,7 @@ def ppo_minibatch_loss(
     :param advantages: ``(batch,)`` advantages.
     :param returns: ``(batch,)`` returns (the value targets).
     :param coefficients: ``[clip_range, clip_range_vf, ent_coef, vf_coef]`` as a tensor (so that
-        a schedule does not recompile the function); ``clip_range_vf`` is read only with ``clip_values``.
+        a schedule does not recompile); ``clip_range_vf`` is read only with ``clip_values``.
     :param normalize_advantage: normalize the advantages within the minibatch.
     :param clip_values: clip the value change by ``clip_range_vf``.
     :return: the loss, and the detached statistics ``[policy gradient loss, value loss,
@@ -102,51 +114,132 @@ def ppo_minibatch_loss(
     return loss, stats
 
 
-_compiled_loss: Callable[..., tuple[torch.Tensor, torch.Tensor]] | None = None
+class _Loss(torch.nn.Module):
+    """The policy's loss as a module, so that ``torch.func.functional_call`` can swap its parameters."""
+
+    def __init__(self, policy: torch.nn.Module) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, *args: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        return ppo_minibatch_loss(self.policy, *args)
 
 
-def _loss_function() -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
-    """The compiled loss (compiled once per process; one graph serves every policy of the same shapes)."""
-    global _compiled_loss
-    if _compiled_loss is None:
-        _compiled_loss = torch.compile(ppo_minibatch_loss, dynamic=False)
-    return _compiled_loss
+def ppo_minibatch_step(
+    loss_module: _Loss,
+    params: dict[str, torch.Tensor],
+    adam: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]],
+    hyper: torch.Tensor,
+    minibatch: tuple[torch.Tensor, ...],
+    coefficients: torch.Tensor,
+    normalize_advantage: bool,
+    clip_values: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """
+    One SB3 PPO minibatch step: the loss, its gradient, norm clipping and Adam, in place.
+
+    :param loss_module: the policy's :class:`_Loss`.
+    :param params: the policy's parameters by name (``policy.<name>``), detached: updated in place.
+    :param adam: Adam's state of each parameter in ``params``' order, ``(steps, exp_avg,
+        exp_avg_sq)``: updated in place.
+    :param hyper: ``[lr, beta1, beta2, eps, max_grad_norm, kl_limit]``; a minibatch whose
+        approximate KL exceeds ``kl_limit`` (1.5 ``target_kl``, or infinity) changes nothing.
+    :param minibatch: ``(observations, actions, old_values, old_log_prob, advantages, returns)``.
+    :param coefficients: see :func:`ppo_minibatch_loss`.
+    :return: the loss (detached) and the statistics of :func:`ppo_minibatch_loss`.
+    """
+    lr, beta1, beta2, eps, max_grad_norm, kl_limit = hyper.unbind()
+
+    def loss_of(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        loss, stats = torch.func.functional_call(loss_module, p, (*minibatch, coefficients, normalize_advantage, clip_values))
+        return loss, (loss.detach(), stats)
+
+    grads, (loss, stats) = torch.func.grad(loss_of, has_aux=True)(params)
+    gradients = [grads[name] for name in params]
+    # torch.nn.utils.clip_grad_norm_: the norm of the per-tensor norms, one coefficient clamped at 1.
+    total_norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g, 2.0) for g in gradients]), 2.0)
+    clip = torch.clamp(max_grad_norm / (total_norm + 1e-6), max=1.0)
+    update = stats[_APPROX_KL] <= kl_limit  # SB3 stops before the optimizer step of such a minibatch
+    steps, exp_avgs, exp_avg_sqs = adam
+    for param, grad, step, exp_avg, exp_avg_sq in zip(params.values(), gradients, steps, exp_avgs, exp_avg_sqs):
+        # torch.optim.Adam (amsgrad, weight decay and maximize off), each write kept only with ``update``.
+        grad = grad * clip
+        new_step = step + 1
+        new_exp_avg = exp_avg.lerp(grad, 1 - beta1)
+        new_exp_avg_sq = exp_avg_sq * beta2 + (1 - beta2) * grad * grad
+        bias_correction1 = 1 - beta1**new_step
+        bias_correction2_sqrt = (1 - beta2**new_step).sqrt()
+        denom = new_exp_avg_sq.sqrt() / bias_correction2_sqrt + eps
+        new_param = param - (lr / bias_correction1) * new_exp_avg / denom
+        step.copy_(torch.where(update, new_step, step))
+        exp_avg.copy_(torch.where(update, new_exp_avg, exp_avg))
+        exp_avg_sq.copy_(torch.where(update, new_exp_avg_sq, exp_avg_sq))
+        param.copy_(torch.where(update, new_param, param))
+    return loss, stats
+
+
+_compiled_step: Callable[..., tuple[torch.Tensor, torch.Tensor]] | None = None
+_BACKEND = "inductor"  # torch.compile's; the tests check some branches with "aot_eager" (the same graph, not code-generated)
+
+
+def _step_function() -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
+    """The compiled step (compiled once per process; its graph serves every policy of the same shapes)."""
+    global _compiled_step
+    if _compiled_step is None:
+        _compiled_step = torch.compile(ppo_minibatch_step, dynamic=False, backend=_BACKEND)
+    return _compiled_step
+
+
+_cannot_compile = False  # torch.compile failed in this process: SB3's train() from then on
 
 
 class CompiledPPOUpdate:
-    """Mixin for SB3's ``PPO`` (before it in the bases): ``train()`` with the compiled loss.
+    """Mixin for SB3's ``PPO`` (before it in the bases): ``train()`` with the compiled minibatch step.
 
-    ``compile_update`` (default True) turns it off per model; set-ups the compiled loss does not
-    cover use SB3's ``train()`` (see the module's docstring).
+    ``compile_update`` (default True) turns it off per model; set-ups the step does not cover
+    use SB3's ``train()`` (see the module's docstring).
     """
 
     compile_update: bool = True
 
     def compiles_update(self) -> bool:
-        """Whether :meth:`train` runs the compiled loss for this model (else SB3's own ``train()``)."""
-        policy = self.policy  # type: ignore[attr-defined]
+        """Whether :meth:`train` runs the compiled step for this model (else SB3's own ``train()``)."""
+        model: Any = self
+        optimizer = model.policy.optimizer
+        group = optimizer.param_groups[0] if len(optimizer.param_groups) == 1 else {}
         return (
             self.compile_update
+            and not _cannot_compile
             and isinstance(self, PPO)
-            and isinstance(self.action_space, spaces.Discrete)
-            and isinstance(policy.features_extractor, FlattenExtractor)
-            and isinstance(self.observation_space, spaces.Box)
-        )
+            and isinstance(model.action_space, spaces.Discrete)
+            and isinstance(model.observation_space, spaces.Box)
+            and isinstance(model.policy.features_extractor, FlattenExtractor)
+            and type(optimizer) is torch.optim.Adam
+            and len(group.get("params", ())) == len(list(model.policy.parameters()))
+            and not group.get("amsgrad") and not group.get("maximize") and group.get("weight_decay") == 0
+            and not group.get("capturable") and not group.get("differentiable")
+        )  # fmt: skip
 
     def train(self) -> None:
-        """One PPO update on the rollout buffer: SB3's ``PPO.train()``, the loss compiled."""
+        """One PPO update on the rollout buffer: SB3's ``PPO.train()``, each minibatch step compiled."""
         if not self.compiles_update():
             return super().train()  # type: ignore[misc]
         model: Any = self
-        policy = model.policy
+        policy, optimizer = model.policy, model.policy.optimizer
         policy.set_training_mode(True)
-        model._update_learning_rate(policy.optimizer)
+        model._update_learning_rate(optimizer)
         progress = model._current_progress_remaining
         clip_range = model.clip_range(progress)
         clip_range_vf = model.clip_range_vf(progress) if model.clip_range_vf is not None else None
-        coefficients = torch.tensor(
-            [clip_range, clip_range_vf or 0.0, model.ent_coef, model.vf_coef], dtype=torch.float32, device=model.device
-        )
+        group = optimizer.param_groups[0]
+        kl_limit = float("inf") if model.target_kl is None else 1.5 * model.target_kl
+        as_tensor = lambda values: torch.tensor(values, dtype=torch.float32, device=model.device)  # noqa: E731
+        hyper = as_tensor([group["lr"], *group["betas"], group["eps"], model.max_grad_norm, kl_limit])
+        coefficients = as_tensor([clip_range, clip_range_vf or 0.0, model.ent_coef, model.vf_coef])
+        loss_module = _Loss(policy)
+        params = {f"policy.{name}": p.detach() for name, p in policy.named_parameters()}
+        adam = _adam_state(optimizer, list(policy.parameters()))
+        random_state = np.random.get_state()
         data = _buffer_tensors(model.rollout_buffer, model.device)
         size = data[0].shape[0]
         batch_size = model.batch_size or size
@@ -159,26 +252,41 @@ class CompiledPPOUpdate:
             for start in range(0, size, batch_size):
                 index = order[start : start + batch_size]
                 normalize = model.normalize_advantage and len(index) > 1
-                loss, minibatch_stats = _run_loss(
-                    policy, *(tensor[index] for tensor in data), coefficients, normalize, clip_range_vf is not None
-                )
+                minibatch = tuple(tensor[index] for tensor in data)
+                arguments = (loss_module, params, adam, hyper, minibatch, coefficients, normalize, clip_range_vf is not None)
+                if not stats:  # the first step compiles, and may find that this machine cannot
+                    try:
+                        loss, minibatch_stats = _step_function()(*arguments)
+                    except Exception as exc:  # torch.compile's backends raise their own types
+                        _give_up_compiling(exc)
+                        np.random.set_state(random_state)  # nothing changed: SB3's update from the start
+                        return super().train()  # type: ignore[misc]
+                else:
+                    loss, minibatch_stats = _step_function()(*arguments)
                 stats.append(minibatch_stats)
                 if model.target_kl is not None:
                     approx_kl = minibatch_stats[_APPROX_KL].item()
-                    if approx_kl > 1.5 * model.target_kl:
+                    if approx_kl > kl_limit:  # the step left everything as it was
                         continue_training = False
                         if model.verbose >= 1:
                             print(f"Early stopping at step {epoch} due to reaching max kl: {approx_kl:.2f}")
                         break
-                policy.optimizer.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
-                policy.optimizer.step()
             model._n_updates += 1
             if not continue_training:
                 break
         table = torch.stack(stats).cpu().numpy()
         _log(model, table, table[epoch_start:, _APPROX_KL], loss, clip_range, clip_range_vf)
+
+
+def _adam_state(optimizer: torch.optim.Adam, params: list[torch.Tensor]) -> tuple[list[torch.Tensor], ...]:
+    """``(steps, exp_avgs, exp_avg_sqs)`` of Adam's state, created as Adam creates it when empty."""
+    for p in params:
+        state = optimizer.state[p]
+        if not state:  # torch.optim.Adam._init_group: a float32 step counter, zero moments
+            state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
+            state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+    return tuple([optimizer.state[p][key] for p in params] for key in ("step", "exp_avg", "exp_avg_sq"))
 
 
 def _buffer_tensors(buffer: Any, device: torch.device) -> list[torch.Tensor]:
@@ -196,32 +304,18 @@ def _buffer_tensors(buffer: Any, device: torch.device) -> list[torch.Tensor]:
     ]  # fmt: skip
 
 
-_eager_fallback = False  # this machine could not compile the loss: run it eagerly
-_compiled_once = False
-
-
-def _run_loss(*args: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """The compiled loss; the eager one, after one warning, when this machine cannot compile it."""
-    global _eager_fallback, _compiled_once
-    if _eager_fallback:
-        return ppo_minibatch_loss(*args)
-    if _compiled_once:
-        return _loss_function()(*args)
-    try:
-        result = _loss_function()(*args)
-    except Exception as exc:  # torch.compile's backends raise their own types (no C++ compiler, ...)
-        _eager_fallback = True
-        lines = str(exc).strip().splitlines()
-        warnings.warn(
-            f"torch.compile could not compile PPO's loss ({lines[0] if lines else type(exc).__name__}); the "
-            "update runs eagerly, about 1.5x slower. Install a C++ compiler (apt-get install g++) to compile it, "
-            "or pass --no-compile to silence this.",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-        return ppo_minibatch_loss(*args)
-    _compiled_once = True
-    return result
+def _give_up_compiling(exc: Exception) -> None:
+    """Say once that this process cannot compile, and use SB3's update from now on."""
+    global _cannot_compile
+    _cannot_compile = True
+    lines = str(exc).strip().splitlines()
+    warnings.warn(
+        f"torch.compile could not compile PPO's update ({lines[0] if lines else type(exc).__name__}); SB3's own "
+        "update runs instead, the same update about 3x slower. Install a C++ compiler (apt-get install g++) to "
+        "compile it, or pass --no-compile to silence this.",
+        RuntimeWarning,
+        stacklevel=3,
+    )
 
 
 def _log(model: Any, stats: np.ndarray, approx_kls: np.ndarray, loss: torch.Tensor | None,
@@ -239,17 +333,6 @@ def _log(model: Any, stats: np.ndarray, approx_kls: np.ndarray, loss: torch.Tens
     model.logger.record("train/clip_range", clip_range)
     if clip_range_vf is not None:
         model.logger.record("train/clip_range_vf", clip_range_vf)
-
-
-# Compiling takes 3-15 s here, once per process; with Table 2 it then saves about 1.5 ms per
-# minibatch of 64, 0.5 s per 2048 steps: it pays after some 20k-60k steps. ``covrl train``
-# compiles by default when at least this many steps are left to train.
-COMPILE_MIN_STEPS = 100_000
-
-
-def worth_compiling(steps_to_go: int) -> bool:
-    """Whether a run with ``steps_to_go`` steps left gains from compiling (``covrl train``'s default)."""
-    return steps_to_go >= COMPILE_MIN_STEPS
 
 
 _COMPILED_CLASSES: dict[type, type] = {}

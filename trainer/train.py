@@ -403,9 +403,9 @@ def run_training(
         SB3's synchronous loop.
     :param lookahead: steps answered from the simulators' lookaheads while their requests are in
         flight (:mod:`covrl.protocol.lookahead`, protocol 1.4); the same training; takes the place of ``overlap``.
-    :param compile_update: PPO's minibatch loss compiled by ``torch.compile``
+    :param compile_update: PPO's minibatch step compiled by ``torch.compile``
         (:mod:`covrl.trainer.compiled_update`: the same update, faster); False: SB3's ``train()``;
-        ``None``: compile when at least 100k steps are left (compiling takes seconds).
+        ``None``: compile when at least 300k steps are left (compiling takes up to a minute).
     :return: where things went and the statistics of the last 100 episodes.
     :raises UsageError: invalid or contradictory arguments.
     :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved; with
