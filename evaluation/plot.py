@@ -27,11 +27,15 @@ def event_dirs(run: str | Path) -> list[Path]:
     return sorted({path.parent for path in run.rglob("events.out.tfevents.*")})
 
 
-def load_scalars(run: str | Path, tags: tuple[str, ...] = DEFAULT_TAGS) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+def load_scalars(
+    run: str | Path, tags: tuple[str, ...] = DEFAULT_TAGS, until: int | None = None
+) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
     """Read scalar series from every event directory of ``run``.
 
     :param run: the run directory (``covrl train --out DIR``).
     :param tags: the scalar tags to read.
+    :param until: keep only the points logged at or before this step (the curves of a milestone
+        while the run goes on).
     :return: ``{tag: {label: (steps, values)}}``, only tags and directories that have data.
     :raises ValueError: when ``run`` holds no event file.
     """
@@ -49,7 +53,9 @@ def load_scalars(run: str | Path, tags: tuple[str, ...] = DEFAULT_TAGS) -> dict[
         label = str(directory.relative_to(run)) if directory != run else run.name
         for tag in tags:
             if tag in available:
-                events = accumulator.Scalars(tag)
+                events = [e for e in accumulator.Scalars(tag) if until is None or e.step <= until]
+                if not events:
+                    continue
                 steps = np.array([e.step for e in events])
                 values = np.array([e.value for e in events])
                 series.setdefault(tag, {})[label] = (steps, values)
@@ -85,19 +91,21 @@ def imitation_series(settings: dict) -> dict[str, dict[str, tuple[np.ndarray, np
     return series
 
 
-def plot_curves(run: str | Path, out: str | Path, tags: tuple[str, ...] = DEFAULT_TAGS) -> Path:
+def plot_curves(run: str | Path, out: str | Path, tags: tuple[str, ...] = DEFAULT_TAGS, until: int | None = None) -> Path:
     """Draw one panel per tag found in the run's logs and save the figure (atomically).
 
     :param run: the run directory.
     :param out: the image path (format from the suffix, e.g. ``curves.png``).
     :param tags: scalar tags to draw, in panel order.
+    :param until: draw only up to this step (see :func:`load_scalars`).
     :return: the path written.
     :raises ValueError: when none of ``tags`` is logged in the run.
     """
-    series = load_scalars(run, tags)
+    series = load_scalars(run, tags, until)
     found = [tag for tag in tags if tag in series]
     if not found:
-        raise ValueError(f"none of {', '.join(tags)} is logged under {run}; pick tags with --tag")
+        before = "" if until is None else f" at or before step {until}"
+        raise ValueError(f"none of {', '.join(tags)} is logged under {run}{before}; pick tags with --tag")
     return _draw(series, found, Path(run).name, out)
 
 
@@ -150,6 +158,8 @@ def add_plot_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     source.add_argument("--model", metavar="FILE", help="a covrl imitate checkpoint: its DAgger rounds' statistics")
     parser.add_argument("--out", required=True, metavar="FILE", help="image to write, e.g. curves.png")
     parser.add_argument("--tag", action="append", metavar="TAG", help=f"scalar tag to plot (repeatable; default {', '.join(DEFAULT_TAGS)})")
+    parser.add_argument("--until", type=int, metavar="STEPS",
+                        help="draw a run's curves only up to this step (a milestone's curves while the run goes on)")
     parser.set_defaults(func=run_plot)
     return parser
 
@@ -160,7 +170,7 @@ def run_plot(args: argparse.Namespace) -> int:
         if args.model:
             path = plot_imitation(args.model, args.out)
         else:
-            path = plot_curves(args.run, args.out, tuple(args.tag) if args.tag else DEFAULT_TAGS)
+            path = plot_curves(args.run, args.out, tuple(args.tag) if args.tag else DEFAULT_TAGS, args.until)
     except (OSError, ValueError) as exc:
         print(f"covrl plot: {exc}", file=sys.stderr)
         return 2

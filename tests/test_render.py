@@ -87,6 +87,13 @@ def test_plot_draws_the_training_curves_from_tensorboard_logs(tmp_path):
     assert main(["plot", "--run", str(run), "--out", str(out)]) == 0
     with Image.open(out) as image:
         assert image.format == "PNG" and image.size[0] > 2 * image.size[1]  # three panels side by side
+    # A milestone's curves while the run goes on: the points up to its step only.
+    from covrl.evaluation.plot import load_scalars
+
+    (steps, _), = load_scalars(run, until=2000)["rollout/ep_len_mean"].values()
+    assert steps.tolist() == [0, 500, 1000, 1500, 2000]
+    assert main(["plot", "--run", str(run), "--out", str(tmp_path / "early.png"), "--until", "2000"]) == 0
+    assert main(["plot", "--run", str(run), "--out", str(tmp_path / "none.png"), "--until", "-1"]) == 2
 
 
 def test_plot_without_logs_says_how_to_make_them(tmp_path, capsys):
