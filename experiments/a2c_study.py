@@ -153,6 +153,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("gae_0.95", "gae_lambda 0.95 instead of 1.0", overrides={"gae_lambda": 0.95}),
     Condition("n_steps_32", "n_steps 32 instead of 5", overrides={"n_steps": 32}),
     Condition("n_steps_16", "n_steps 16 instead of 5", overrides={"n_steps": 16}),
+    Condition("n_steps_12", "n_steps 12 instead of 5", overrides={"n_steps": 12}),
     Condition("n_steps_8", "n_steps 8 instead of 5", overrides={"n_steps": 8}),
     Condition("lr_1e-4", "learning_rate 1e-4 instead of 7e-4", overrides={"learning_rate": 1e-4}),
     Condition("n_envs_16_lr_2.8e-3", "16 environments, learning_rate 4 x 7e-4", n_envs=16, overrides={"learning_rate": 2.8e-3}),
