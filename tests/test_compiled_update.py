@@ -20,6 +20,7 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.logger import Logger
+from torch._dynamo.utils import counters
 
 from covrl.sim_server.in_process import InProcessClient
 from covrl.trainer import compiled_update
@@ -81,7 +82,10 @@ def test_compiled_update_gives_sb3s_parameters(overrides: list[str], backend: st
     monkeypatch.setattr(compiled_update, "_compiled_step", None)
     compiled_cls = compiled_update_class(OverlappedPPO)
     sb3, sb3_params, sb3_log, sb3_rng = _train(OverlappedPPO, overrides)
+    graphs_before = counters["stats"]["unique_graphs"]
     compiled, params, log, rng = _train(compiled_cls, overrides)
+    # One graph per minibatch size, compiled once for all three updates (not once per update).
+    assert counters["stats"]["unique_graphs"] - graphs_before == (2 if "batch_size=48" in overrides else 1)
     assert compiled.compiles_update() and not isinstance(sb3, CompiledPPOUpdate)
     switched_off = _train(compiled_cls, overrides, compile_update=False)[1]
     for key in switched_off:  # compile_update=False is SB3's train() itself
