@@ -209,6 +209,7 @@ def test_protocol_version_mismatch_names_both_versions(tmp_path):
         (["--algo", "a2c", "--set", "batch_size=64"], "'batch_size'"),
         (["--steps", "100"], "--algo is required"),
         (["--resume", "no-such-checkpoint.zip"], "no-such-checkpoint.zip"),
+        (["--algo", "a2c", "--compile", "--steps", "100"], "--compile: only PPO's update is compiled"),
     ],
 )
 def test_invalid_arguments_are_one_line_and_exit_2(args, fragment):

@@ -451,6 +451,8 @@ def run_training(
     local_sim = connect is None and zenoh_config is None
     if local_sim and len(sim_ids) > 1:
         raise UsageError("several --sim need --connect: without it one local simulator is started")
+    if compile_update and algo != "ppo":
+        raise UsageError(f"--compile: only PPO's update is compiled; {algo} trains with its own update (drop --compile)")
     if steps < 1 or (n_envs is not None and n_envs < 1) or (save_every is not None and save_every < 1):
         raise UsageError("--steps, --n-envs and --save-every must be positive")
     if reconnect_timeout <= 0:
