@@ -484,7 +484,7 @@ def run_training(
         def open_sims(timeout: float = 5.0) -> Simulators:
             # Layouts drawn afresh from where the run is (not the start's sequence again after a resume or reconnect).
             steps_done = model.num_timesteps if model is not None else int(stored["num_timesteps"]) if resume else 0
-            layouts = {**env_kwargs, "seed": layout_seed(env_kwargs["seed"], steps_done)}
+            layouts = {**env_kwargs, "seed": layout_seed(env_kwargs.get("seed"), steps_done)}
             return open_simulators(connect, sim_ids, all_sims, zenoh_config, n_envs, layouts, timeout, verbose, overlap, lookahead)
 
         model: Any = None
