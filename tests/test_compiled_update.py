@@ -53,6 +53,7 @@ def _train(cls: type, overrides: list[str], compile_update: bool = True) -> tupl
         model.compile_update = compile_update
         logger = _Recorder()
         model.set_logger(logger)
+        model.initial = {k: v.detach().clone().numpy() for k, v in model.policy.state_dict().items()}
         model.learn(total_timesteps=2 * 64 * 3)
         params = {k: v.detach().clone().numpy() for k, v in model.policy.state_dict().items()}
     finally:
@@ -87,6 +88,8 @@ def test_compiled_update_gives_sb3s_parameters(overrides: list[str], backend: st
     # One graph per minibatch size, compiled once for all three updates (not once per update).
     assert counters["stats"]["unique_graphs"] - graphs_before == (2 if "batch_size=48" in overrides else 1)
     assert compiled.compiles_update() and not isinstance(sb3, CompiledPPOUpdate)
+    moved = max(float(np.abs(params[k] - compiled.initial[k]).max()) for k in params)
+    assert moved > 1e-3, "training did not change the parameters: the comparison would prove nothing"
     switched_off = _train(compiled_cls, overrides, compile_update=False)[1]
     for key in switched_off:  # compile_update=False is SB3's train() itself
         np.testing.assert_array_equal(switched_off[key], sb3_params[key], err_msg=key)
@@ -107,22 +110,6 @@ def test_compiled_update_gives_sb3s_parameters(overrides: list[str], backend: st
     for key, value in sb3_log.last.items():
         if key.startswith("train/") and isinstance(value, float):
             assert log.last[key] == pytest.approx(value, rel=1e-3, abs=1e-6), key
-
-
-def test_training_changes_the_parameters() -> None:
-    """The comparison above would prove nothing if the updates did not move anything."""
-    env = RemoteVecEnv(2, client=InProcessClient(), obstacles=3, seed=7)
-    try:
-        model = compiled_update_class(OverlappedPPO)(
-            "MlpPolicy", env, seed=3, device="cpu", verbose=0, **model_kwargs(resolve_hyperparams("ppo", overrides=SMALL))
-        )
-        before = {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
-        model.learn(total_timesteps=2 * 64 * 2)
-        assert model.compiles_update()
-        moved = max(float((v - before[k]).abs().max()) for k, v in model.policy.state_dict().items())
-    finally:
-        env.close()
-    assert moved > 1e-3
 
 
 def test_covrl_train_compiles_long_runs_only() -> None:

@@ -33,7 +33,10 @@ def _trained(algo: str, overrides: list[str]) -> tuple[object, dict[str, np.ndar
     return model, before, after
 
 
-@pytest.mark.parametrize("algo", ["ppo", "maskable_ppo"])
+# The fused kernel does not depend on the algorithm: MaskablePPO (which covrl's long runs of the
+# egocentric observation train with it) stands for PPO too, whose long runs use the compiled
+# update (tests/test_compiled_update.py) and whose short ones this same kernel.
+@pytest.mark.parametrize("algo", ["maskable_ppo"])
 def test_fused_adam_gives_the_same_parameters(algo: str) -> None:
     fused, start_fused, end_fused = _trained(algo, [])
     plain, start_plain, end_plain = _trained(
