@@ -254,15 +254,14 @@ class CompiledPPOUpdate:
                 normalize = model.normalize_advantage and len(index) > 1
                 minibatch = tuple(tensor[index] for tensor in data)
                 arguments = (loss_module, params, adam, hyper, minibatch, coefficients, normalize, clip_range_vf is not None)
-                if not stats:  # the first step compiles, and may find that this machine cannot
-                    try:
-                        loss, minibatch_stats = _step_function()(*arguments)
-                    except Exception as exc:  # torch.compile's backends raise their own types
-                        _give_up_compiling(exc)
-                        np.random.set_state(random_state)  # nothing changed: SB3's update from the start
-                        return super().train()  # type: ignore[misc]
-                else:
+                try:
                     loss, minibatch_stats = _step_function()(*arguments)
+                except Exception as exc:  # torch.compile's backends raise their own types
+                    if stats:  # only the first step compiles: a later failure is not this machine's
+                        raise
+                    _give_up_compiling(exc)
+                    np.random.set_state(random_state)  # nothing changed: SB3's update from the start
+                    return super().train()  # type: ignore[misc]
                 stats.append(minibatch_stats)
                 if model.target_kl is not None:
                     approx_kl = minibatch_stats[_APPROX_KL].item()
