@@ -129,6 +129,7 @@ class CoverageWorld:
         self._move_memory = np.empty((n, h, w, 4), dtype=np.int8)  # [env, y, x, action]: _FREE, ...
         self.total_steps = 0
         self.episodes = 0
+        self._ahead: tuple[CoverageWorld, dict] | None = None  # the last lookahead's branches and reply
 
     # ------------------------------------------------------------------ views
 
@@ -152,6 +153,7 @@ class CoverageWorld:
             ``lookahead`` setting also ``lookahead`` (:meth:`lookahead`).
         :raises ProtocolError: ``bad_request`` when ``index`` names no environment of the session.
         """
+        self._ahead = None
         if seed is not None:
             self._rng = np.random.default_rng(seed)
             self._next_scenario = 0
@@ -227,7 +229,8 @@ class CoverageWorld:
             the world is unchanged then.
         """
         actions = self._check_actions(actions)
-        reply, completed = self._advance(actions)
+        ahead, self._ahead = self._ahead, None
+        reply, completed = self._commit(ahead, actions) if ahead is not None else self._advance(actions)
         done = (reply["terminated"] | reply["truncated"]).nonzero()[0]
         if done.size:
             reply["final"] = self._final(done, reply["obs"][done], completed[done])
@@ -247,6 +250,7 @@ class CoverageWorld:
         fields, as they would be before an autoreset (for a branch that ends the episode, its last
         state). The world is left as it was; only the per-episode memories of ray readings and
         move outcomes (which a later step would fill with the same values) keep what was swept.
+        The next :meth:`step` commits the branches of its actions instead of stepping again.
 
         :return: ``{"obs": (4, N, *obs_shape), "reward", "terminated", "truncated": (4, N),
             "info": {"position": (4, N, 2), "covered", "collided": (4, N), "action_mask": (4, N, 4)}}``
@@ -254,6 +258,7 @@ class CoverageWorld:
         k, n = len(MOVES), self.num_envs
         branches = self._branches(k)
         reply = branches._advance(np.repeat(np.arange(k, dtype=np.int64), n))[0]
+        self._ahead = (branches, reply)
         # What the branches swept is what later steps would sweep: keep it (-1, unknown, is the least value).
         for memory in ("_ray_memory", "_move_memory"):
             np.max(getattr(branches, memory).reshape(k, *getattr(self, memory).shape), axis=0, out=getattr(self, memory))
@@ -285,6 +290,23 @@ class CoverageWorld:
         branches._env_cells = np.arange(branches.num_envs) * self._free_padded[0].size
         branches.total_steps = 0
         return branches
+
+    # What a step changes, besides the memories (a lookahead keeps every branch's sweep in those).
+    _STEP_STATE = ("position", "sensors", "covered", "steps", "episode_return", "collided", "last_reward",
+                   "last_done", "seen_obstacles", "_visited", "_covered_padded")
+
+    def _commit(self, ahead: tuple[CoverageWorld, dict], actions: np.ndarray) -> tuple[dict, np.ndarray]:
+        """:meth:`_advance` from the lookahead's branches: environment i takes the state and the
+        reply of its branch ``actions[i]``, which the lookahead computed from this very state."""
+        branches, branch_reply = ahead
+        rows = actions * self.num_envs + self._env_index
+        for name in self._STEP_STATE:
+            getattr(self, name)[...] = getattr(branches, name)[rows]  # in place: the flat views stay valid
+        self.total_steps += self.num_envs
+        reply = {key: branch_reply[key][rows] for key in ("obs", "reward", "terminated", "truncated")}
+        reply["info"] = {key: value[rows] for key, value in branch_reply["info"].items()}
+        reply["final"] = reply["reset"] = None
+        return reply, ~self.collided & (self.covered == self.coverable)
 
     def _advance(self, actions: np.ndarray) -> tuple[dict, np.ndarray]:
         """Step every environment with checked ``actions``; no episode is ended or reset here.

@@ -44,7 +44,14 @@ def test_the_world_predicts_every_step_and_is_left_as_it_was(observation):
         actions = rng.integers(0, 4, ENV["num_envs"])
         reply, expected = predicting.step(actions), plain.step(actions)
         assert_same_replies(reply, expected, f"step {t}")  # asking for lookaheads changed nothing
-        assert np.array_equal(predicting.seen_obstacles, plain.seen_obstacles)
+        for name in CoverageWorld._STEP_STATE + ("coverable", "_free_padded"):  # the step committed from its branches
+            assert np.array_equal(getattr(predicting, name), getattr(plain, name)), f"step {t}: {name}"
+        assert (reply["final"] is None) == (expected["final"] is None), f"step {t}: final"
+        if reply["final"] is not None:
+            for key in ("index", "obs"):
+                assert np.array_equal(reply["final"][key], expected["final"][key]), f"step {t}: final {key}"
+            for key, value in expected["final"]["info"].items():
+                assert np.array_equal(reply["final"]["info"][key], value), f"step {t}: final info {key}"
         assert np.array_equal(predicting.frame("step")["grid"], plain.frame("step")["grid"])
         chosen = (actions, np.arange(ENV["num_envs"]))
         last_obs = reply["obs"].copy()
