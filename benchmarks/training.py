@@ -26,7 +26,6 @@ spent collecting rollouts, where the simulator and the transport are.
 
 from __future__ import annotations
 
-import os
 import time
 from contextlib import ExitStack
 from typing import Any
@@ -43,6 +42,7 @@ from covrl.trainer.eager_vec_env import EagerRemoteVecEnv
 from covrl.trainer.grouped_vec_env import split_groups
 from covrl.trainer.hyperparams import default_hyperparams
 from covrl.trainer.overlap import overlapped_class
+from covrl.trainer.torch_settings import configure_torch_for_training
 from covrl.trainer.vec_env import RemoteVecEnv
 
 OBSTACLES = 5
@@ -124,8 +124,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         (medians over repeats of ``fps`` and ``rollout_fps``; ``ratios`` are remote over
         in-process, ``overlap_ratios`` overlap over in-process, ``lookahead_ratios`` lookahead over in-process)
     """
-    if "OMP_NUM_THREADS" not in os.environ:
-        torch.set_num_threads(1)  # as covrl train does: the simulator needs the other core
+    configure_torch_for_training()  # as covrl train does: one thread (the simulator needs the other core)
     rollouts, repeats = (1, 1) if quick else (2, 3)
     results = []
     with ExitStack() as stack:

@@ -19,6 +19,7 @@ from covrl.evaluation.paper import steps_label
 from covrl.protocol.client import SimClient
 from covrl.trainer import RemoteCoverageEnv, RemoteVecEnv
 from covrl.trainer.callbacks import CoverageStatsCallback, MilestoneCheckpointCallback, paper_milestones
+from covrl.trainer.remote_env import info_at, infos_at
 from covrl.trainer.hyperparams import HyperparamError, default_hyperparams, parse_value, resolve_hyperparams
 from covrl.sim_server.in_process import InProcessClient
 from covrl.trainer.train import layout_seed, resumed_seed
@@ -299,3 +300,48 @@ def test_a_resumed_run_draws_new_layouts_and_the_same_ones_from_the_same_checkpo
         finally:
             env.close()
     assert layouts[1] != layouts[0] and layouts[1] == layouts[2]
+
+
+def test_infos_at_gives_every_rows_info_at():
+    session = InProcessClient().create(num_envs=6, obstacles=5, seed=1)
+    session.reset(seed=1)
+    for t in range(40):
+        info = session.step(np.random.default_rng(t).integers(0, 4, 6))["info"]
+        rows = infos_at(info, 6)
+        for i, row in enumerate(rows):
+            expected = info_at(info, i)
+            assert row.keys() == expected.keys()
+            for key, value in expected.items():
+                assert type(row[key]) is type(value), (t, key)
+                assert np.array_equal(row[key], value) and np.asarray(row[key]).dtype == np.asarray(value).dtype, (t, key)
+        rows[0]["position"][0] = -7  # a row is the caller's own: the reply and the other rows keep theirs
+        assert info["position"][0, 0] != -7 and rows[1]["position"][0] != -7
+
+
+def test_training_without_distribution_checks_learns_the_same_parameters():
+    import torch
+
+    from covrl.trainer.torch_settings import configure_torch_for_training
+
+    def trained(validate: bool) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        torch.distributions.Distribution.set_default_validate_args(validate)
+        env = RemoteVecEnv(2, client=InProcessClient(), obstacles=5, seed=4)
+        try:
+            model = PPO("MlpPolicy", env, seed=4, device="cpu", n_steps=64, batch_size=32, n_epochs=2, verbose=0)
+            initial = [p.detach().numpy().copy() for p in model.policy.parameters()]
+            model.learn(256)
+        finally:
+            env.close()
+        return initial, [p.detach().numpy().copy() for p in model.policy.parameters()]
+
+    threads, validate = torch.get_num_threads(), torch.distributions.Distribution._validate_args
+    try:
+        configure_torch_for_training()
+        assert torch.distributions.Distribution._validate_args is False and torch.get_num_threads() == 1
+        initial, checked = trained(True)
+        unchecked = trained(False)[1]
+    finally:
+        torch.set_num_threads(threads)
+        torch.distributions.Distribution.set_default_validate_args(validate)
+    assert not all(np.array_equal(a, b) for a, b in zip(initial, checked))  # training moved them
+    assert all(np.array_equal(a, b) for a, b in zip(checked, unchecked))

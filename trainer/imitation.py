@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +49,7 @@ from covrl.rules.files import write_atomic
 from covrl.rules.observation import egocentric_memory
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
 from covrl.trainer.remote_env import Obstacles, env_settings
+from covrl.trainer.torch_settings import configure_torch_for_training
 from covrl.trainer.train import (
     Endpoints,
     TrainingStopped,
@@ -262,8 +262,7 @@ def run_imitation(
         "protocol": PROTOCOL_VERSION,
         "imitation": imitation,
     }
-    if "OMP_NUM_THREADS" not in os.environ:
-        torch.set_num_threads(1)  # as in covrl train: the simulator needs a core of its own
+    configure_torch_for_training()  # as covrl train does
     if seed is not None:
         torch.manual_seed(seed)
 

@@ -96,6 +96,23 @@ def info_at(info: dict[str, Any], i: int) -> dict[str, Any]:
     return {key: value.item() if np.ndim(value) == 0 else value for key, value in row_info(info, i).items()}
 
 
+def infos_at(info: dict[str, Any], n: int) -> list[dict[str, Any]]:
+    """
+    Every environment's :func:`info_at` of a batched protocol info block, one conversion per field.
+
+    :param info: a reply's ``info`` map of arrays with one row per environment.
+    :param n: the number of environments (rows).
+    :return: ``[info_at(info, i) for i in range(n)]``, built without a NumPy call per row.
+    """
+    columns: dict[str, list[Any]] = {}
+    for key, value in info.items():
+        if key == "scenario":
+            continue
+        value = np.array(value, dtype=np.int32 if key == "position" else None)  # a copy of the block
+        columns[key] = value.tolist() if value.ndim == 1 else list(value)  # Python scalars, or rows of the copy
+    return [{key: column[i] for key, column in columns.items()} for i in range(n)]
+
+
 class RemoteCoverageEnv(gym.Env):
     """
     The coverage task of the paper, simulated by a remote covrl simulator.

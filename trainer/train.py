@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import shlex
 import time
 from collections.abc import Callable
@@ -27,7 +26,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -54,6 +52,7 @@ from covrl.trainer.memory import simulator_settings
 from covrl.trainer.overlap import overlap_groups, overlapped_class
 from covrl.trainer.periodic_eval import evaluation_callbacks
 from covrl.trainer.remote_env import env_settings
+from covrl.trainer.torch_settings import configure_torch_for_training
 from covrl.trainer.training_log import training_logger
 from covrl.trainer.vec_env import RemoteVecEnv, RobotMemoryVecEnv
 
@@ -474,10 +473,7 @@ def run_training(
     if resume is not None:  # what earlier phases recorded (covrl imitate's) stays with the run
         settings.update({key: stored[key] for key in _CARRIED_SETTINGS if key in stored})
 
-    if "OMP_NUM_THREADS" not in os.environ:
-        # A 64-64 MLP is fastest on one thread, and the simulator process needs a core of its own:
-        # with torch's default (all cores) a 2-core machine trains about 4x slower.
-        torch.set_num_threads(1)
+    configure_torch_for_training()  # one thread (the simulator needs the other core), no distribution checks
 
     with contextlib.ExitStack() as stack:
         # 2. The simulators (a local child process unless one was named) and 3. the environments.

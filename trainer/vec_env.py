@@ -29,7 +29,7 @@ from covrl.protocol.lookahead import LookaheadSession, create_lookahead_session
 from covrl.protocol.presets import check_presets
 from covrl.rules.observation import PAPER_RAYS
 from covrl.trainer.memory import check_paper_space, setting
-from covrl.trainer.remote_env import Obstacles, env_settings, info_at
+from covrl.trainer.remote_env import Obstacles, env_settings, info_at, infos_at
 
 
 def split_envs(n_envs: int, n_parts: int) -> list[int]:
@@ -197,7 +197,7 @@ class RemoteVecEnv(VecEnv):
         truncated = np.concatenate([np.asarray(reply["truncated"], dtype=bool) for reply in replies])
         infos: list[dict[str, Any]] = []
         for reply in replies:
-            infos.extend(info_at(reply["info"], i) for i in range(len(reply["reward"])))
+            infos.extend(infos_at(reply["info"], len(reply["reward"])))
         for info in infos:
             info["TimeLimit.truncated"] = False
         for offset, reply in zip(self.offsets, replies):

@@ -1,0 +1,24 @@
+"""The process-wide torch settings of covrl's training: one thread, no distribution checks.
+
+- One thread: a 64-64 MLP is fastest on one thread, and the simulator process needs a core of
+  its own (with torch's default, all cores, a 2-core machine trained about 4x slower). Left
+  alone when ``OMP_NUM_THREADS`` is set, so that a user's own choice wins.
+- No argument checks in ``torch.distributions``: SB3 builds a ``Categorical`` for every policy
+  pass, and checking its logits and each sampled action took about a tenth of a rollout step
+  here. The checks only raise on invalid input; they draw no random numbers and change no value,
+  so results are the same with or without them.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+
+
+def configure_torch_for_training() -> None:
+    """Set the settings above for this process (what ``covrl train``, ``covrl imitate`` and the
+    training benchmarks run with)."""
+    if "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(1)
+    torch.distributions.Distribution.set_default_validate_args(False)
