@@ -4,7 +4,7 @@
   its own (with torch's default, all cores, a 2-core machine trained about 4x slower). Left
   alone when ``OMP_NUM_THREADS`` is set, so that a user's own choice wins.
 - No argument checks in ``torch.distributions``: SB3 builds a ``Categorical`` for every policy
-  pass, and checking its logits and each sampled action took about a tenth of a rollout step
+  pass, and checking its logits and each sampled action took 6-8% of a rollout step (py-spy)
   here. The checks only raise on invalid input; they draw no random numbers and change no value,
   so results are the same with or without them.
 """
