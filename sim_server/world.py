@@ -291,9 +291,8 @@ class CoverageWorld:
         branches.total_steps = 0
         return branches
 
-    # What a step changes, besides the memories (a lookahead keeps every branch's sweep in those).
-    _STEP_STATE = ("position", "sensors", "covered", "steps", "episode_return", "collided", "last_reward",
-                   "last_done", "seen_obstacles", "_visited", "_covered_padded")
+    # What a commit copies back: the per-environment state but the memories (a lookahead keeps every branch's sweep in those).
+    _STEP_STATE = tuple(name for name in _ENV_STATE if name not in ("_ray_memory", "_move_memory"))
 
     def _commit(self, ahead: tuple[CoverageWorld, dict], actions: np.ndarray) -> tuple[dict, np.ndarray]:
         """:meth:`_advance` from the lookahead's branches: environment i takes the state and the
