@@ -88,10 +88,11 @@ def test_ppo_run_with_a_local_simulator_then_resume(tmp_path):
     run = tmp_path / "ppo-run"
     result = covrl_train(
         "--algo", "ppo", "--steps", "1536", "--n-envs", "2", "--set", "n_steps=128", "n_epochs=2",
-        "--save-every", "512", "--seed", "1", "--out", str(run),
+        "learning_rate=lin_3e-4", "--save-every", "512", "--seed", "1", "--out", str(run),
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert "started local simulator local-" in result.stdout and str(run / "model.zip") in result.stdout
+    assert "(step_000000512.zip, step_000001024.zip, step_000001536.zip)" in result.stdout  # the last one once
     assert (run / "settings.json").is_file() and list((run / "tb").glob("events.out.tfevents.*"))
     names = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert names == ["step_000000512.zip", "step_000001024.zip", "step_000001536.zip"]
@@ -101,6 +102,7 @@ def test_ppo_run_with_a_local_simulator_then_resume(tmp_path):
     assert settings["env"]["obstacles"] == 0 and settings["env"]["observation"] == "paper"
     assert settings["hyperparams"]["n_steps"] == 128 and settings["hyperparams"]["vf_coef"] == 0.05
     assert model.n_steps == 128 and model.vf_coef == 0.05
+    assert settings["hyperparams"]["learning_rate"] == "lin_3e-4" and model.lr_schedule(0.5) == pytest.approx(1.5e-4)
 
     first = read_settings(run / "checkpoints" / "step_000001536.zip")
     assert first["train_seconds"] > 0 and first["training"]["ep_len_mean"] > 0  # RESULTS.md's columns

@@ -13,6 +13,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
+from stable_baselines3.common.callbacks import BaseCallback
 
 from covrl.agents.checkpoints import load_policy, read_settings, save_checkpoint
 from covrl.evaluation.paper import steps_label
@@ -194,6 +195,41 @@ def test_config_file_then_set_flags_override_the_defaults(tmp_path):
 def test_bad_overrides_name_the_key(algo, overrides, message):
     with pytest.raises(HyperparamError, match=message):
         resolve_hyperparams(algo, None, overrides)
+
+
+def test_lin_schedule_decays_the_learning_rate_and_clip_range_over_the_run():
+    from covrl.trainer.hyperparams import LinearSchedule, model_kwargs
+
+    params = resolve_hyperparams("ppo", None, ["learning_rate=lin_1e-3", "clip_range=lin_0.3"])
+    assert params["learning_rate"] == "lin_1e-3"  # the settings stay JSON
+    env = RemoteVecEnv(2, client=InProcessClient(), obstacles=0, seed=1)
+    try:
+        kwargs = model_kwargs({**params, "n_steps": 32, "batch_size": 32, "n_epochs": 1})
+        assert isinstance(kwargs["learning_rate"], LinearSchedule)
+        model = PPO("MlpPolicy", env, seed=1, device="cpu", verbose=0, **kwargs)
+        rates = []  # the rate each update ran with, read before the next rollout
+
+        class Rates(BaseCallback):
+            def _on_rollout_start(self) -> None:
+                rates.append(self.model.policy.optimizer.param_groups[0]["lr"])
+
+            def _on_step(self) -> bool:
+                return True
+
+        model.learn(256, callback=Rates())  # four rollouts of 64 steps, an update after each
+    finally:
+        env.close()
+    assert rates[1:] == pytest.approx([7.5e-4, 5e-4, 2.5e-4])  # after 64, 128, 192 of the 256 steps
+    assert model.policy.optimizer.param_groups[0]["lr"] == 0.0  # the last update: at the run's end
+    assert model.clip_range(0.5) == pytest.approx(0.15) and model.lr_schedule(1.0) == pytest.approx(1e-3)
+
+
+@pytest.mark.parametrize("value", ["lin_", "lin_fast", "lin_-1e-3", "lin_0"])
+def test_a_bad_lin_schedule_names_the_key_and_the_notation(value):
+    with pytest.raises(HyperparamError, match=f"'learning_rate'.*{value}.*lin_<positive number>"):
+        resolve_hyperparams("ppo", None, [f"learning_rate={value}"])
+    with pytest.raises(HyperparamError, match="'ent_coef' for ppo must be a number"):
+        resolve_hyperparams("ppo", None, ["ent_coef=lin_0.01"])  # only learning_rate and clip_range are schedules
 
 
 def test_bad_config_file_key_is_named(tmp_path):

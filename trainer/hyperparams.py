@@ -3,6 +3,10 @@
 Precedence: the paper's defaults, then a YAML file (``--config FILE``, a flat mapping of
 SB3 constructor arguments), then ``--set key=value`` flags. Every key is checked against the
 algorithm's constructor, so a typo is an error naming the key, not a silent default.
+
+``learning_rate`` and ``clip_range`` also take ``lin_<value>`` (RL Zoo's notation): a linear
+decay from ``<value>`` at the run's first step to 0 at its last (``--steps``), a
+:class:`LinearSchedule`. The paper's tables use constants.
 """
 
 from __future__ import annotations
@@ -58,6 +62,51 @@ _RESERVED = {"self", "policy", "env", "tensorboard_log", "verbose", "seed", "dev
 
 class HyperparamError(ValueError):
     """A hyperparameter override names an unknown key or has a value of the wrong type."""
+
+
+# Hyperparameters that SB3 takes as a schedule (a function of the progress remaining) too.
+_SCHEDULES = ("learning_rate", "clip_range")
+_LINEAR_PREFIX = "lin_"
+
+
+class LinearSchedule:
+    """A value falling linearly from ``initial`` to 0 over a run, as SB3 calls schedules.
+
+    SB3 calls it with the progress remaining, 1 at the first step of ``learn`` and 0 at
+    ``total_timesteps``; a resumed run continues the decay where its checkpoint stopped.
+
+    :param initial: the value at the start.
+    :raises ValueError: when ``initial`` is not a positive number.
+    """
+
+    def __init__(self, initial: float) -> None:
+        if not float(initial) > 0:
+            raise ValueError(f"a linear schedule starts at a positive value, got {initial!r}")
+        self.initial = float(initial)
+
+    def __call__(self, progress_remaining: float) -> float:
+        """:return: ``initial * progress_remaining``."""
+        return self.initial * progress_remaining
+
+    def __repr__(self) -> str:
+        return f"LinearSchedule({self.initial!r})"
+
+
+def linear_schedule_value(key: str, value: str) -> float:
+    """The initial value of a ``lin_<value>`` setting.
+
+    :raises HyperparamError: when ``<value>`` is not a positive number.
+    """
+    text = value[len(_LINEAR_PREFIX):]
+    try:
+        initial = float(text)
+    except ValueError:
+        initial = float("nan")
+    if not initial > 0:
+        raise HyperparamError(
+            f"hyperparameter {key!r}: {value!r} is not a linear schedule; write lin_<positive number>, e.g. lin_3e-4"
+        )
+    return initial
 
 
 def default_hyperparams(algo: str) -> dict[str, Any]:
@@ -198,7 +247,8 @@ def model_kwargs(hyperparams: dict[str, Any]) -> dict[str, Any]:
     """
     The SB3 constructor's keyword arguments for ``hyperparams``: a copy, with a feature
     extractor given by name (``policy_kwargs: {features_extractor_class: frontier_distance}``,
-    see :data:`covrl.trainer.networks.FEATURES_EXTRACTORS`) replaced by its class, and SB3's default
+    see :data:`covrl.trainer.networks.FEATURES_EXTRACTORS`) replaced by its class, a ``lin_<value>``
+    learning rate or clip range replaced by its :class:`LinearSchedule`, and SB3's default
     Adam optimizer asked for its fused kernel (``optimizer_kwargs: {fused: false}`` turns it off;
     the updates are the same within float rounding).
 
@@ -214,6 +264,9 @@ def model_kwargs(hyperparams: dict[str, Any]) -> dict[str, Any]:
         # 1.7x faster PPO training with the paper's tiny networks (tests/test_fused_adam.py).
         policy_kwargs["optimizer_kwargs"] = {"fused": True, **(policy_kwargs.get("optimizer_kwargs") or {})}
     kwargs["policy_kwargs"] = policy_kwargs
+    for key in _SCHEDULES:
+        if isinstance(kwargs.get(key), str):  # lin_<value>, checked by validate_hyperparams
+            kwargs[key] = LinearSchedule(linear_schedule_value(key, kwargs[key]))
     name = policy_kwargs.get("features_extractor_class")
     if isinstance(name, str):
         if name not in FEATURES_EXTRACTORS:
@@ -225,6 +278,9 @@ def model_kwargs(hyperparams: dict[str, Any]) -> dict[str, Any]:
 
 
 def _coerce(algo: str, key: str, value: Any, default: Any) -> Any:
+    if key in _SCHEDULES and isinstance(value, str) and value.startswith(_LINEAR_PREFIX):
+        linear_schedule_value(key, value)
+        return value  # kept as text: the settings stay JSON; model_kwargs builds the schedule
     if default is None:
         return value  # not one of the paper's keys: SB3 checks it
     if isinstance(default, bool):

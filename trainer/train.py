@@ -576,7 +576,7 @@ def run_training(
     result = TrainResult(
         run_dir=run_dir,
         model_path=model_path,
-        checkpoints=[*checkpoints.saved, final],
+        checkpoints=list(dict.fromkeys([*checkpoints.saved, final])),  # a periodic one may be the final one
         num_timesteps=model.num_timesteps,
         wall_time=time.time() - started,
         ep_rew_mean=float(np.mean([e["r"] for e in episodes])) if episodes else float("nan"),
