@@ -42,7 +42,7 @@ from covrl.trainer.eager_vec_env import EagerRemoteVecEnv
 from covrl.trainer.grouped_vec_env import split_groups
 from covrl.trainer.hyperparams import default_hyperparams
 from covrl.trainer.overlap import overlapped_class
-from covrl.trainer.torch_settings import configure_torch_for_training
+from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.vec_env import RemoteVecEnv
 
 OBSTACLES = 5
@@ -124,7 +124,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         (medians over repeats of ``fps`` and ``rollout_fps``; ``ratios`` are remote over
         in-process, ``overlap_ratios`` overlap over in-process, ``lookahead_ratios`` lookahead over in-process)
     """
-    configure_torch_for_training()  # as covrl train does: one thread (the simulator needs the other core)
+    configure_torch()  # as covrl train does: one thread (the simulator needs the other core)
     rollouts, repeats = (1, 1) if quick else (2, 3)
     results = []
     with ExitStack() as stack:

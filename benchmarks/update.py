@@ -29,7 +29,7 @@ from covrl.benchmarks.timing import median
 from covrl.sim_server.in_process import InProcessClient
 from covrl.trainer.compiled_update import compiled_update_class
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
-from covrl.trainer.torch_settings import configure_torch_for_training
+from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.vec_env import RemoteVecEnv
 
 # name: (Adam's keyword arguments, compiled step)
@@ -58,7 +58,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     :return: one row per variant: ``{"variant", "minibatches", "ms_per_minibatch", "speedup"}``
         (median over repeats; ``speedup`` against ``for-loop``)
     """
-    configure_torch_for_training()  # as covrl train does
+    configure_torch()  # as covrl train does
     overrides = ["n_steps=128"] + (["n_epochs=1"] if quick else [])
     params = resolve_hyperparams("ppo", overrides=overrides)
     env = RemoteVecEnv(16, client=InProcessClient(), obstacles=5, seed=0)

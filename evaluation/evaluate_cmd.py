@@ -90,6 +90,10 @@ def run_eval(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         return _usage(str(exc))
     cap = episode_cap(scenarios[0].width, scenarios[0].height) if args.max_steps is None else args.max_steps
+    if any(kind == "model" for kind, _ in args.agents):
+        from covrl.agents.torch_settings import configure_torch
+
+        configure_torch()  # one thread, as in training: the simulator process needs the other core
     try:
         results = run_agent_rows(agents, scenarios, args.connect, args.sim, args.zenoh_config, args.num_envs, cap)
     except (ProtocolError, RuntimeError) as exc:

@@ -56,7 +56,7 @@ from covrl.rules.scenarios import read_scenarios
 from covrl.sim_server.in_process import InProcessClient, InProcessSession
 from covrl.trainer.hyperparams import default_hyperparams, model_kwargs
 from covrl.trainer.remote_env import env_settings
-from covrl.trainer.torch_settings import configure_torch_for_training
+from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.vec_env import RemoteVecEnv
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios" / "open-100.jsonl"
@@ -234,7 +234,7 @@ def evaluate_model(model: A2C, condition: Condition, deterministic: bool) -> dic
 
 def run_one(condition: Condition, seed: int, steps: int, save_dir: Path | None) -> dict[str, Any]:
     """Train one A2C of ``condition`` with ``seed`` for ``steps`` steps; evaluate it."""
-    configure_torch_for_training()  # as covrl train does
+    configure_torch()  # as covrl train does
     params = default_hyperparams("a2c")
     params.update(condition.overrides)
     env_kwargs = env_settings(obstacles=0, seed=seed, observation="paper", **condition.env)

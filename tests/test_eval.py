@@ -128,11 +128,20 @@ def test_replaying_the_trajectories_gives_the_same_metrics(evaluated):
     assert endings == {"collided", "success", "truncated"}  # every way an episode can end was replayed
 
 
-def test_eval_with_a_checkpoint_queries_the_policy_on_the_batch(evaluated, tmp_path, capsys):
+def test_eval_with_a_checkpoint_queries_the_policy_on_the_batch(evaluated, tmp_path, capsys, monkeypatch):
+    import torch
+
     checkpoint = make_checkpoint(tmp_path / "untrained.zip")
     out = tmp_path / "policy.csv"
-    code = main(["eval", "--model", str(checkpoint), "--agent", "frontier", "--scenarios", str(evaluated["file"]),
-                 "--num-envs", "4", "--max-steps", "60", "--deterministic", "--csv", str(out)])  # fmt: skip
+    threads = torch.get_num_threads()
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    torch.set_num_threads(2)
+    try:
+        code = main(["eval", "--model", str(checkpoint), "--agent", "frontier", "--scenarios", str(evaluated["file"]),
+                     "--num-envs", "4", "--max-steps", "60", "--deterministic", "--csv", str(out)])  # fmt: skip
+        assert torch.get_num_threads() == 1  # policies run on one thread, as in training
+    finally:
+        torch.set_num_threads(threads)
     assert code == 0
     _, rows = table_rows(capsys.readouterr().out)
     assert [row[0] for row in rows] == [str(checkpoint), "frontier"]

@@ -357,7 +357,7 @@ def test_infos_at_gives_every_rows_info_at():
 def test_training_without_distribution_checks_learns_the_same_parameters():
     import torch
 
-    from covrl.trainer.torch_settings import configure_torch_for_training
+    from covrl.agents.torch_settings import configure_torch
 
     def trained(validate: bool) -> tuple[list[np.ndarray], list[np.ndarray]]:
         torch.distributions.Distribution.set_default_validate_args(validate)
@@ -372,7 +372,7 @@ def test_training_without_distribution_checks_learns_the_same_parameters():
 
     threads, validate = torch.get_num_threads(), torch.distributions.Distribution._validate_args
     try:
-        configure_torch_for_training()
+        configure_torch()
         assert torch.distributions.Distribution._validate_args is False and torch.get_num_threads() == 1
         initial, checked = trained(True)
         unchecked = trained(False)[1]

@@ -49,7 +49,7 @@ from covrl.rules.files import write_atomic
 from covrl.rules.observation import egocentric_memory
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
 from covrl.trainer.remote_env import Obstacles, env_settings
-from covrl.trainer.torch_settings import configure_torch_for_training
+from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.train import (
     Endpoints,
     TrainingStopped,
@@ -262,7 +262,7 @@ def run_imitation(
         "protocol": PROTOCOL_VERSION,
         "imitation": imitation,
     }
-    configure_torch_for_training()  # as covrl train does
+    configure_torch()  # as covrl train does
     if seed is not None:
         torch.manual_seed(seed)
 

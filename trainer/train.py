@@ -52,7 +52,7 @@ from covrl.trainer.memory import simulator_settings
 from covrl.trainer.overlap import overlap_groups, overlapped_class
 from covrl.trainer.periodic_eval import evaluation_callbacks
 from covrl.trainer.remote_env import env_settings
-from covrl.trainer.torch_settings import configure_torch_for_training
+from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.training_log import training_logger
 from covrl.trainer.vec_env import RemoteVecEnv, RobotMemoryVecEnv
 
@@ -473,7 +473,7 @@ def run_training(
     if resume is not None:  # what earlier phases recorded (covrl imitate's) stays with the run
         settings.update({key: stored[key] for key in _CARRIED_SETTINGS if key in stored})
 
-    configure_torch_for_training()  # one thread (the simulator needs the other core), no distribution checks
+    configure_torch()  # one thread (the simulator needs the other core), no distribution checks
 
     with contextlib.ExitStack() as stack:
         # 2. The simulators (a local child process unless one was named) and 3. the environments.
