@@ -24,7 +24,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from covrl.agents.bitgrid import bit_grid
+from covrl.rules.bitgrid import bit_grid
 from covrl.agents.planners import PLANNERS
 from covrl.agents.robot_map import RobotMap
 from covrl.rules.observation import PAPER_RAYS, PAPER_SIZE

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from typing import Iterator, Sequence
 
-from covrl.agents.bitgrid import BitGrid
+from covrl.rules.bitgrid import BitGrid
 from covrl.agents.robot_map import RobotMap
 
 

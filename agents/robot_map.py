@@ -12,7 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
-from covrl.agents.bitgrid import BitGrid
+from covrl.rules.bitgrid import BitGrid
 from covrl.rules.rays import RAY_DIRECTIONS
 
 
@@ -58,8 +58,8 @@ class RobotMap:
         robot = cls.__new__(cls)
         robot.grid = grid
         robot.position = grid.cell(int(position[0]), int(position[1]))
-        robot.covered = _mask(covered)
-        robot.obstacles = _mask(obstacles)
+        robot.covered = grid.mask_of(covered)
+        robot.obstacles = grid.mask_of(obstacles)
         robot.free = robot.covered | 1 << robot.position
         return robot
 
@@ -101,7 +101,3 @@ class RobotMap:
         neighbours = self.grid.neighbour[self.position]
         return [a for a, cell in enumerate(neighbours) if cell is None or not (self.obstacles >> cell) & 1]
 
-
-def _mask(cells: np.ndarray) -> int:
-    """Bit mask of a boolean grid ``[y, x]`` (bit ``y * width + x``)."""
-    return int.from_bytes(np.packbits(np.asarray(cells, dtype=bool).reshape(-1), bitorder="little").tobytes(), "little")

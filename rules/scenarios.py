@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import json
 import os
-from collections import deque
 from dataclasses import dataclass
 from typing import Iterable
 
 import numpy as np
 
+from covrl.rules.bitgrid import BitGrid, bit_grid
 from covrl.rules.files import read_json_lines, write_atomic
 from covrl.rules.grid import MAX_SIZE, MIN_SIZE, MOVES
 
@@ -99,18 +99,8 @@ def reachable_mask(obstacles: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     :param start: start cell ``(x, y)``.
     :return: boolean grid of the same shape.
     """
-    height, width = obstacles.shape
-    reached = np.zeros_like(obstacles, dtype=bool)
-    reached[start[1], start[0]] = True
-    queue = deque([start])
-    while queue:
-        x, y = queue.popleft()
-        for dx, dy in MOVES:
-            nx, ny = x + dx, y + dy
-            if 0 <= nx < width and 0 <= ny < height and not obstacles[ny, nx] and not reached[ny, nx]:
-                reached[ny, nx] = True
-                queue.append((nx, ny))
-    return reached
+    grid = bit_grid(obstacles.shape[1], obstacles.shape[0])
+    return grid.grid_of(_reachable(grid, obstacles, start))
 
 
 def coverable_mask(obstacles: np.ndarray, start: tuple[int, int]) -> np.ndarray:
@@ -118,13 +108,20 @@ def coverable_mask(obstacles: np.ndarray, start: tuple[int, int]) -> np.ndarray:
 
     These are the cells that sensing can ever cover; success means covering all of them.
     """
-    reached = np.pad(reachable_mask(obstacles, start), 1)
-    height, width = obstacles.shape
-    near = np.zeros((height, width), dtype=bool)
-    for dy in (0, 1, 2):
-        for dx in (0, 1, 2):
-            near |= reached[dy : dy + height, dx : dx + width]
-    return near & ~obstacles
+    grid = bit_grid(obstacles.shape[1], obstacles.shape[0])
+    return grid.grid_of(grid.dilate8(_reachable(grid, obstacles, start)) & grid.mask_of(~obstacles))
+
+
+def _reachable(grid: BitGrid, obstacles: np.ndarray, start: tuple[int, int]) -> int:
+    """:func:`reachable_mask` as a bit mask: the start grown one move at a time over free cells
+    (a breadth-first search whose every round is a few integer operations)."""
+    free = grid.mask_of(~obstacles)
+    reached = 1 << grid.cell(*start)
+    while True:
+        grown = (grid.dilate4(reached) & free) | reached
+        if grown == reached:
+            return reached
+        reached = grown
 
 
 def is_completable(obstacles: np.ndarray, start: tuple[int, int]) -> bool:

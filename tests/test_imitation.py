@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT, covrl_in_process
-from covrl.agents.bitgrid import bit_grid
+from covrl.rules.bitgrid import bit_grid
 from covrl.agents.checkpoints import load_policy, read_settings
 from covrl.agents.planners import RolloutPlanner
 from covrl.agents.robot_map import RobotMap

@@ -13,6 +13,7 @@ from covrl.rules.scenarios import (
     has_free_neighbour,
     is_completable,
     random_layout,
+    reachable_mask,
     read_scenarios,
     write_scenarios,
 )
@@ -45,6 +46,32 @@ def test_walled_in_cells_are_not_coverable():
     grid2 = np.zeros((5, 5), dtype=bool)
     grid2[0, 1] = grid2[1, 0] = grid2[1, 1] = True
     assert not coverable_mask(grid2, (4, 4))[0, 0]
+
+
+def _flood(obstacles: np.ndarray, start: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Reachable and coverable cells by the definitions, cell by cell (the oracle of the bit-mask search)."""
+    height, width = obstacles.shape
+    reached = np.zeros_like(obstacles)
+    todo = [start]
+    while todo:
+        x, y = todo.pop()
+        if 0 <= x < width and 0 <= y < height and not obstacles[y, x] and not reached[y, x]:
+            reached[y, x] = True
+            todo += [(x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)]
+    coverable = np.array([[not obstacles[y, x] and reached[max(0, y - 1) : y + 2, max(0, x - 1) : x + 2].any()
+                           for x in range(width)] for y in range(height)])  # fmt: skip
+    return reached, coverable
+
+
+@pytest.mark.parametrize("width, height, obstacles", [(9, 9, 10), (9, 9, 40), (16, 7, 30), (32, 32, 300), (2, 2, 2)])
+def test_reachable_and_coverable_cells_match_their_definitions(width, height, obstacles):
+    rng = np.random.default_rng(width * height + obstacles)
+    for _ in range(60):
+        s = random_layout(rng, width, height, obstacles)
+        grid = s.obstacle_grid()
+        reached, coverable = _flood(grid, s.start)
+        assert np.array_equal(reachable_mask(grid, s.start), reached)
+        assert np.array_equal(coverable_mask(grid, s.start), coverable)
 
 
 def test_start_on_random_layout_is_uniform_enough():

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from covrl.agents.bitgrid import bit_grid
+from covrl.rules.bitgrid import bit_grid
 from covrl.agents.memory import RobotMemory
 from covrl.agents.planners import FrontierPlanner
 from covrl.agents.robot_map import RobotMap

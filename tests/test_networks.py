@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from covrl.agents.bitgrid import bit_grid
+from covrl.rules.bitgrid import bit_grid
 from covrl.agents.planners import cell_preferences, nearest_target
 from covrl.agents.robot_map import RobotMap
 from covrl.agents.spaces import to_gym_space

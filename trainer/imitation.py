@@ -38,7 +38,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from covrl.agents.bitgrid import bit_grid
+from covrl.rules.bitgrid import bit_grid
 from covrl.agents.checkpoints import algorithm_class, read_settings, save_checkpoint
 from covrl.agents.local_window import QUANTUM
 from covrl.agents.planners import RolloutPlanner

@@ -1,4 +1,5 @@
-"""Sets of grid cells as Python integers, for planners that search fast in pure Python.
+"""Sets of grid cells as Python integers, for searches that run fast in pure Python (the
+classical planners, the reachable cells of a layout).
 
 Cell ``(x, y)`` is bit ``y * width + x`` of a mask, so a set operation on cells is one integer
 operation, and growing a set by one move (or by a 3x3 window) is a handful of shifts.
@@ -8,6 +9,8 @@ from __future__ import annotations
 
 from functools import lru_cache
 from typing import Iterator
+
+import numpy as np
 
 from covrl.rules.grid import MOVES
 
@@ -63,6 +66,17 @@ class BitGrid:
         """``mask`` plus its 8-neighbours: the union of the 3x3 windows of its cells."""
         mask |= ((mask << 1) & self.not_west_column) | ((mask >> 1) & self.not_east_column)
         return mask | ((mask << self.width) & self.full) | (mask >> self.width)
+
+    @staticmethod
+    def mask_of(cells: np.ndarray) -> int:
+        """Bit mask of a boolean grid ``[y, x]`` (bit ``y * width + x``)."""
+        flat = np.asarray(cells, dtype=bool).reshape(-1)
+        return int.from_bytes(np.packbits(flat, bitorder="little").tobytes(), "little")
+
+    def grid_of(self, mask: int) -> np.ndarray:
+        """The boolean grid ``(height, width)``, indexed ``[y, x]``, of ``mask`` (the inverse of :meth:`mask_of`)."""
+        packed = np.frombuffer(mask.to_bytes((self.size + 7) // 8, "little"), dtype=np.uint8)
+        return np.unpackbits(packed, count=self.size, bitorder="little").astype(bool).reshape(self.height, self.width)
 
     @staticmethod
     def cells(mask: int) -> Iterator[int]:
