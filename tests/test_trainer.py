@@ -224,7 +224,7 @@ def test_lin_schedule_decays_the_learning_rate_and_clip_range_over_the_run():
     assert model.clip_range(0.5) == pytest.approx(0.15) and model.lr_schedule(1.0) == pytest.approx(1e-3)
 
 
-@pytest.mark.parametrize("value", ["lin_", "lin_fast", "lin_-1e-3", "lin_0"])
+@pytest.mark.parametrize("value", ["lin_", "lin_fast", "lin_-1e-3", "lin_0", "lin_inf"])
 def test_a_bad_lin_schedule_names_the_key_and_the_notation(value):
     with pytest.raises(HyperparamError, match=f"'learning_rate'.*{value}.*lin_<positive number>"):
         resolve_hyperparams("ppo", None, [f"learning_rate={value}"])

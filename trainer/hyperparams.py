@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import difflib
 import inspect
+import math
 from pathlib import Path
 from typing import Any
 
@@ -72,15 +73,15 @@ _LINEAR_PREFIX = "lin_"
 class LinearSchedule:
     """A value falling linearly from ``initial`` to 0 over a run, as SB3 calls schedules.
 
-    SB3 calls it with the progress remaining, 1 at the first step of ``learn`` and 0 at
-    ``total_timesteps``; a resumed run continues the decay where its checkpoint stopped.
+    SB3 calls it with the progress remaining, ``1 - steps done / total steps``: 1 at the run's
+    first step, 0 at ``--steps``; a resumed run continues the decay where its checkpoint stopped.
 
     :param initial: the value at the start.
-    :raises ValueError: when ``initial`` is not a positive number.
+    :raises ValueError: when ``initial`` is not a positive finite number.
     """
 
     def __init__(self, initial: float) -> None:
-        if not float(initial) > 0:
+        if not 0 < float(initial) < math.inf:
             raise ValueError(f"a linear schedule starts at a positive value, got {initial!r}")
         self.initial = float(initial)
 
@@ -95,14 +96,14 @@ class LinearSchedule:
 def linear_schedule_value(key: str, value: str) -> float:
     """The initial value of a ``lin_<value>`` setting.
 
-    :raises HyperparamError: when ``<value>`` is not a positive number.
+    :raises HyperparamError: when ``<value>`` is not a positive finite number.
     """
     text = value[len(_LINEAR_PREFIX):]
     try:
         initial = float(text)
     except ValueError:
         initial = float("nan")
-    if not initial > 0:
+    if not 0 < initial < math.inf:
         raise HyperparamError(
             f"hyperparameter {key!r}: {value!r} is not a linear schedule; write lin_<positive number>, e.g. lin_3e-4"
         )
