@@ -100,7 +100,7 @@ def reachable_mask(obstacles: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     :return: boolean grid of the same shape.
     """
     grid = bit_grid(obstacles.shape[1], obstacles.shape[0])
-    return grid.grid_of(_reachable(grid, obstacles, start))
+    return grid.grid_of(_reachable(grid, grid.mask_of(~obstacles), start))
 
 
 def coverable_mask(obstacles: np.ndarray, start: tuple[int, int]) -> np.ndarray:
@@ -109,13 +109,13 @@ def coverable_mask(obstacles: np.ndarray, start: tuple[int, int]) -> np.ndarray:
     These are the cells that sensing can ever cover; success means covering all of them.
     """
     grid = bit_grid(obstacles.shape[1], obstacles.shape[0])
-    return grid.grid_of(grid.dilate8(_reachable(grid, obstacles, start)) & grid.mask_of(~obstacles))
-
-
-def _reachable(grid: BitGrid, obstacles: np.ndarray, start: tuple[int, int]) -> int:
-    """:func:`reachable_mask` as a bit mask: the start grown one move at a time over free cells
-    (a breadth-first search whose every round is a few integer operations)."""
     free = grid.mask_of(~obstacles)
+    return grid.grid_of(grid.dilate8(_reachable(grid, free, start)) & free)
+
+
+def _reachable(grid: BitGrid, free: int, start: tuple[int, int]) -> int:
+    """:func:`reachable_mask` as a bit mask of the ``free`` cells' mask: the start grown one move at
+    a time over free cells (a breadth-first search whose every round is a few integer operations)."""
     reached = 1 << grid.cell(*start)
     while True:
         grown = (grid.dilate4(reached) & free) | reached
