@@ -54,15 +54,32 @@ _LOST_GRACE = 0.5
 # A suspension of this process that ended up to this long before the simulator's token
 # disappeared explains the loss (Zenoh notices expired links within about a second of resuming).
 _SUSPENSION_WINDOW = 5.0
+# How often :func:`discover_simulators` asks again after an empty answer, in seconds.
+_REDISCOVER_PAUSE = 0.05
 
 
 def discover_simulators(zsession: zenoh.Session, timeout: float = 1.0) -> list[str]:
     """List the ids of the simulators alive, by a liveliness query on ``covrl/alive/sim/*``.
 
+    An empty answer is asked again (every ``_REDISCOVER_PAUSE`` seconds) until ``timeout``:
+    through a router, a liveliness query sent just after the session used a simulator was seen
+    to come back empty for a few tens of milliseconds (Zenoh 1.10). So an empty list costs the
+    whole ``timeout``; a non-empty one comes with the first answer that has it.
+
     :param zsession: an open Zenoh session (see :func:`covrl.protocol.transport.open_zenoh`)
     :param timeout: how long to wait for the answers, in seconds
     :return: the simulator ids, sorted, without duplicates
     """
+    deadline = time.monotonic() + timeout
+    while True:
+        found = _simulator_tokens(zsession, max(deadline - time.monotonic(), 0.0))
+        if found or time.monotonic() + _REDISCOVER_PAUSE >= deadline:
+            return sorted(found)
+        time.sleep(_REDISCOVER_PAUSE)
+
+
+def _simulator_tokens(zsession: zenoh.Session, timeout: float) -> set[str]:
+    """The simulator ids in one liveliness query's replies."""
     found: set[str] = set()
     for reply in zsession.liveliness().get(keys.SIM_TOKEN_ALL, timeout=timeout):
         sample = reply.ok
@@ -72,7 +89,7 @@ def discover_simulators(zsession: zenoh.Session, timeout: float = 1.0) -> list[s
             found.add(keys.sim_id_from_token(sample.key_expr))
         except ValueError:
             continue  # a token under covrl/alive/sim/ that is not a valid id: not ours
-    return sorted(found)
+    return found
 
 
 def _serve_command(endpoints: list[str]) -> str:

@@ -395,6 +395,17 @@ def test_a_trainer_cannot_hijack_sessions_through_the_secure_router(secure_route
         rogue.close()
 
 
+def test_discovery_right_after_using_a_session_through_the_secure_router_finds_the_simulator(secure_router, tls_material: Path):
+    """A liveliness query just after a session was used can come back empty through the router
+    (Zenoh 1.10, a window of tens of milliseconds); ``discover_simulators`` asks again."""
+    endpoint, sim_id, tmp = secure_router
+    for attempt in range(5):
+        config = client_config(tmp, tls_material, endpoint, f"discoverer-{attempt}")
+        with SimClient(None, sim_id=sim_id, zenoh_config=str(config), discover_timeout=DISCOVER) as client:
+            use_a_session(client)
+            assert discover_simulators(client._zenoh, timeout=DISCOVER) == [sim_id]
+
+
 def test_the_simulator_user_may_serve_through_the_secure_router(secure_router, tls_material: Path):
     """The rules let the simulator's own user serve (the counterpart of the test above)."""
     endpoint, sim_id, tmp = secure_router
