@@ -13,7 +13,10 @@ randomness from the ``rng`` they are given: the same seed draws the same layouts
   (east-west or north-south at random), with a free aisle around them and ``cross_aisles`` gaps
   through every row.
 
-Both take the random generator ``rng`` (the only source of randomness), the grid's ``width`` and
+:func:`training_floors` draws a varied mix of either kind for a learner (room sizes, shelf
+pitches, cross aisles and furniture drawn per layout).
+
+Both generators take the random generator ``rng`` (the only source of randomness), the grid's ``width`` and
 ``height`` in cells, ``furniture`` (that many more obstacle cells drawn uniformly among the free
 ones) and ``max_tries`` (draws before giving up, with a ``ValueError`` that says what to change).
 """
@@ -72,6 +75,30 @@ def aisles_layout(
         return shelves if across else shelves.T
 
     return _finish(rng, draw, furniture, max_tries, f"{width}x{height} aisles {pitch} cells apart")
+
+
+def training_floors(rng: np.random.Generator, layout: str, size: int, count: int) -> list[Scenario]:
+    """Draw ``count`` floors of kind ``layout`` on a ``size x size`` grid, each with its own options.
+
+    Rooms: ``room`` 5-7 cells, 1-cell doors; aisles: ``pitch`` 3-4 cells, 1-2 cross aisles; both
+    with 0 to ``size * size / 32`` furniture cells (the ``scenarios/`` floor sets use 6-cell rooms,
+    pitch 3 or 4, and ``size * size / 32`` furniture on rooms: inside these ranges).
+
+    :param layout: one of :data:`LAYOUTS`.
+    :raises ValueError: an unknown ``layout``, a size outside the grid sizes, or ``count < 1``.
+    """
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown floor layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
+    _check(size, size, count=(count, 1))
+    floors = []
+    for _ in range(count):
+        furniture = int(rng.integers(0, size * size // 32 + 1))
+        if layout == "rooms":
+            floors.append(rooms_layout(rng, size, size, room=int(rng.integers(5, 8)), furniture=furniture))
+        else:
+            floors.append(aisles_layout(rng, size, size, pitch=int(rng.integers(3, 5)),
+                                        cross_aisles=int(rng.integers(1, 3)), furniture=furniture))  # fmt: skip
+    return floors
 
 
 def _check(width: int, height: int, **least: tuple[int, int]) -> None:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO_ROOT
-from covrl.rules.floors import aisles_layout, rooms_layout
+from covrl.rules.floors import aisles_layout, rooms_layout, training_floors
 from covrl.rules.scenarios import is_completable, read_scenarios
 
 
@@ -64,6 +64,18 @@ def test_the_same_seed_draws_the_same_floors_and_another_seed_others():
 
     assert floors(7) == floors(7)
     assert floors(7) != floors(8)
+
+
+@pytest.mark.parametrize("layout", ["rooms", "aisles"])
+def test_training_floors_vary_their_options_and_are_all_coverable(layout: str):
+    floors = training_floors(np.random.default_rng(3), layout, 16, 40)
+    assert len(floors) == 40 and all(f.width == f.height == 16 for f in floors)
+    assert all(is_completable(f.obstacle_grid(), f.start) for f in floors)
+    counts = {len(f.obstacles) for f in floors}
+    assert len(counts) > 10  # furniture and room sizes / pitches drawn per layout
+    assert floors == training_floors(np.random.default_rng(3), layout, 16, 40)
+    with pytest.raises(ValueError, match="'hall'"):
+        training_floors(np.random.default_rng(3), "hall", 16, 4)
 
 
 @pytest.mark.parametrize(

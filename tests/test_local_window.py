@@ -115,6 +115,30 @@ def test_covrl_imitate_on_two_grid_sizes_gives_a_policy_covrl_eval_runs_on_a_16_
     assert row.split()[1] == "10" and int(row.split()[-1]) == 0  # every scenario played; the mask: no collisions
 
 
+def test_covrl_imitate_with_floors_plays_rooms_and_aisles_beside_random_layouts(tmp_path):
+    run = tmp_path / "floors"
+    done = covrl("imitate", "--observation", "local", "--sizes", "9", "--floors", "rooms,aisles", "--steps", "4800",
+                 "--rounds", "2", "--n-envs", "16", "--epochs", "1", "--seed", "0", "--out", str(run))  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    settings = read_settings(run / "model.zip")
+    assert settings["imitation"]["floors"] == ["rooms", "aisles"]
+    first = settings["imitation"]["history"][0]
+    # The teacher's round: three worlds of 16 environments, each covering its own layouts (a world
+    # where no episode ended has a NaN success, which fails too).
+    for world in ("9", "rooms9", "aisles9"):
+        assert first[f"success_{world}"] > 0.9, (world, first)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--floors", "rooms"], "--floors needs --sizes"),
+    (["--sizes", "9", "--floors", "rooms,hall"], "--floors 'hall'"),
+])  # fmt: skip
+def test_covrl_imitate_refuses_floors_it_cannot_draw(tmp_path, args, message):
+    done = covrl("imitate", "--observation", "local", *args, "--out", str(tmp_path / "run"), timeout=60)
+    assert done.returncode == 2 and message in done.stderr, done.stderr
+    assert not (tmp_path / "run").exists()
+
+
 def test_covrl_imitate_refuses_sizes_with_the_egocentric_observation(tmp_path):
     done = covrl("imitate", "--sizes", "9,16", "--out", str(tmp_path / "run"), timeout=60)
     assert done.returncode == 2

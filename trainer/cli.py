@@ -178,12 +178,20 @@ def _register_imitate(subparsers: argparse._SubParsersAction) -> None:
                         "(--width/--height are then ignored)")
     parser.add_argument("--density", type=_density, metavar="LOW-HIGH",
                         help="with --sizes: obstacle fraction of the grid's cells, drawn per layout, e.g. 0-0.12")
+    parser.add_argument("--floors", type=_floors, default=[], metavar="KIND,...",
+                        help="with --sizes: train on generated floors too (rooms, aisles, or both: rooms,aisles), "
+                        "one more session per size and kind")
     parser.set_defaults(func=imitate_main)  # fmt: skip
 
 
 def _sizes(text: str) -> list[int]:
     """``9,12,16`` -> ``[9, 12, 16]`` (grid sides)."""
     return [_grid_size(part) for part in text.split(",") if part.strip()]
+
+
+def _floors(text: str) -> list[str]:
+    """``rooms,aisles`` -> ``["rooms", "aisles"]`` (floor kinds; checked by ``run_imitation``)."""
+    return [part.strip() for part in text.split(",") if part.strip()]
 
 
 def _density(text: str) -> tuple[float, float]:
@@ -232,6 +240,7 @@ def imitate_main(args: argparse.Namespace) -> int:
             observation=args.observation,
             sizes=args.sizes,
             density=args.density,
+            floors=args.floors,
         ),
     )
 

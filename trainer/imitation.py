@@ -21,6 +21,9 @@ DAgger (Ross et al., 2011), one round after another:
    set of best moves, and the critic on the discounted returns of the episodes played.
 
 ``init`` starts from an earlier run's policy instead, every round played by the student.
+With ``sizes``, every round plays one session per grid size (random obstacles), and with
+``floors`` one more per size and floor kind, whose session deals layouts of
+:func:`covrl.rules.floors.training_floors` (rooms behind walls with doorways, shelf aisles).
 The result is an ordinary covrl checkpoint: ``covrl eval --model`` evaluates it, and
 ``covrl train --resume`` continues it with MaskablePPO on the real reward (the hyperparameters
 stored in it are those of that PPO phase).
@@ -46,6 +49,8 @@ from covrl.agents.robot_map import RobotMap
 from covrl.protocol.errors import ProtocolError
 from covrl.protocol.version import PROTOCOL_VERSION
 from covrl.rules.files import write_atomic
+from covrl.rules.floors import LAYOUTS as FLOOR_LAYOUTS
+from covrl.rules.floors import training_floors
 from covrl.rules.observation import egocentric_memory
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
 from covrl.trainer.remote_env import Obstacles, env_settings
@@ -64,6 +69,8 @@ from covrl.trainer.train import (
 TEACHERS = ("rollout", "privileged")
 # A state seen again (the student looping through it) weighs up to this many times one seen once.
 REPEAT_WEIGHT = 4.0
+# Layouts a floor session deals in turn (drawn once per run, from the run's seed).
+FLOORS_PER_WORLD = 128
 
 
 @dataclass
@@ -164,6 +171,7 @@ def run_imitation(
     observation: str = "egocentric",
     sizes: list[int] | tuple[int, ...] = (),
     density: tuple[float, float] | None = None,
+    floors: list[str] | tuple[str, ...] = (),
 ) -> ImitationResult:
     """
     Train a MaskablePPO policy by DAgger on the ``rollout`` planner (see the module docstring).
@@ -203,6 +211,10 @@ def run_imitation(
         simulator, ``steps`` split evenly between them.
     :param density: with ``sizes``, the fraction of a grid's cells that are obstacles, ``(low,
         high)``, drawn per layout (instead of ``obstacles``).
+    :param floors: with ``sizes``, floor kinds (``"rooms"``, ``"aisles"``) to train on as well:
+        for each size and kind, ``n_envs`` more environments that deal ``FLOORS_PER_WORLD``
+        generated floors. A floor session whose layouts exceed the simulator's work budget is
+        refused by it (fewer ``n_envs``, smaller sizes, or a larger ``--max-request-work``).
     :raises UsageError: invalid arguments, or an ``out`` that already holds a run.
     """
     if teacher_name not in TEACHERS:
@@ -215,7 +227,12 @@ def run_imitation(
         raise UsageError(f"--observation {observation!r}: choose egocentric or local")
     if sizes and observation != "local":
         raise UsageError("--sizes needs --observation local: the egocentric observation's size is the grid's")
-    worlds = max(1, len(sizes))
+    if floors and not sizes:
+        raise UsageError("--floors needs --sizes: the floor sessions are drawn at each of those grid sizes")
+    unknown = [kind for kind in floors if kind not in FLOOR_LAYOUTS]
+    if unknown:
+        raise UsageError(f"--floors {unknown[0]!r}: choose among {', '.join(FLOOR_LAYOUTS)}")
+    worlds = max(1, len(sizes) * (1 + len(floors)))
     if steps < rounds * n_envs * worlds:
         raise UsageError(f"--steps {steps} is less than one step per environment and round ({rounds} x {n_envs} x {worlds})")
     obstacles = list(obstacles) if isinstance(obstacles, (list, tuple)) else obstacles
@@ -228,6 +245,13 @@ def run_imitation(
                      seed=None if seed is None else seed + 1000 * number, width=size, height=size)
         for number, size in enumerate(sizes)
     ] or [env_kwargs]  # fmt: skip
+    names = [str(size) for size in sizes]
+    floor_rng = np.random.default_rng(None if seed is None else [seed, 1])
+    for kind in floors:
+        for size in sizes:
+            layouts = [layout.to_dict() for layout in training_floors(floor_rng, kind, size, FLOORS_PER_WORLD)]
+            world_kwargs.append(env_settings(scenarios=layouts, observation=observation, seed=None if seed is None else seed + 1000 * len(names)))
+            names.append(f"{kind}{size}")
     env_kwargs = world_kwargs[0]
     start_from: dict[str, Any] = {}
     if init is not None:
@@ -249,7 +273,8 @@ def run_imitation(
     imitation = {"teacher": teacher_name, "steps": steps, "rounds": rounds, "epochs": epochs, "noise": noise,
                  "batch_size": batch_size, "learning_rate": learning_rate,
                  "init": None if init is None else str(init), "sample": sample,
-                 "sizes": list(sizes), "density": None if density is None else list(density)}  # fmt: skip
+                 "sizes": list(sizes), "density": None if density is None else list(density),
+                 "floors": list(floors)}  # fmt: skip
     if start_from:
         imitation["before"] = start_from.get("imitation")
     settings: dict[str, Any] = {
@@ -270,7 +295,7 @@ def run_imitation(
         sims = open_simulators(connect, sim_ids, False, zenoh_config, n_envs, env_kwargs, 5.0, verbose)
         stack.callback(sims.close)
         envs = [sims.env]
-        for more in world_kwargs[1:]:  # the other sizes: more sessions on the same simulators
+        for more in world_kwargs[1:]:  # the other sizes and floors: more sessions on the same simulators
             other = open_simulators(sims.endpoint, [client.sim_id for client in sims.clients], False, zenoh_config,
                                     n_envs, more, 5.0, 0)  # fmt: skip
             stack.callback(other.close)
@@ -313,7 +338,7 @@ def run_imitation(
                 for number_of_world, (one, teacher) in enumerate(zip(envs, teachers)):
                     obs[number_of_world], part = _play(one, obs[number_of_world], length, teacher, student, fit, rng, noise)
                     parts.append(part)
-                stats = _merge_worlds(parts, sizes)
+                stats = _merge_worlds(parts, names)
                 for _ in range(epochs):
                     fit.epoch()
                 played += length * env.num_envs * worlds
@@ -359,8 +384,9 @@ def _obstacle_range(size: int, density: tuple[float, float]) -> list[int]:
     return [round(low * size * size), round(high * size * size)]
 
 
-def _merge_worlds(parts: list[dict[str, float]], sizes: list[int] | tuple[int, ...]) -> dict[str, float]:
-    """One round's statistics over the grid sizes played: overall (episodes weighed by size) and per size (``success_16``)."""
+def _merge_worlds(parts: list[dict[str, float]], names: list[str]) -> dict[str, float]:
+    """One round's statistics over the worlds played: overall (episodes weighed by world) and per
+    world, named by its size or floor kind and size (``success_16``, ``success_rooms16``)."""
     if len(parts) == 1:
         return parts[0]
     episodes = np.array([part["episodes"] for part in parts])
@@ -373,9 +399,9 @@ def _merge_worlds(parts: list[dict[str, float]], sizes: list[int] | tuple[int, .
         values = np.array([part[key] for part in parts])
         ended = episodes > 0
         merged[key] = float(np.average(values[ended], weights=episodes[ended])) if ended.any() else float("nan")
-    for size, part in zip(sizes, parts):
+    for name, part in zip(names, parts):
         for key in ("agreement", "success", "length"):
-            merged[f"{key}_{size}"] = part[key]
+            merged[f"{key}_{name}"] = part[key]
     return merged
 
 
