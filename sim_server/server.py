@@ -392,10 +392,12 @@ class SimServer:
             self.sessions.close(client, session.id)
             raise ProtocolError("no_handshake", f"client {client!r} went away during create; send hello again")
         world = session.world
+        scenarios = session.settings.scenarios
+        layouts = f"obstacles={session.settings.obstacles}" if scenarios is None else f"scenarios={len(scenarios)}"
         logger.info(
-            "session %s created: client=%s stream=%s num_envs=%d size=%dx%d obstacles=%s observation=%s",
+            "session %s created: client=%s stream=%s num_envs=%d size=%dx%d %s observation=%s",
             session.id[:8], client, stream.stream_id, session.num_envs, session.settings.width,
-            session.settings.height, session.settings.obstacles, session.settings.observation,
+            session.settings.height, layouts, session.settings.observation,
         )
         return {
             "session": session.id,
