@@ -249,7 +249,10 @@ def run_imitation(
     floor_rng = np.random.default_rng(None if seed is None else [seed, 1])
     for kind in floors:
         for size in sizes:
-            layouts = [layout.to_dict() for layout in training_floors(floor_rng, kind, size, FLOORS_PER_WORLD)]
+            try:
+                layouts = [layout.to_dict() for layout in training_floors(floor_rng, kind, size, FLOORS_PER_WORLD)]
+            except ValueError as exc:
+                raise UsageError(f"--floors {kind} --sizes {size}: {exc}") from None
             world_kwargs.append(env_settings(scenarios=layouts, observation=observation, seed=None if seed is None else seed + 1000 * len(names)))
             names.append(f"{kind}{size}")
     env_kwargs = world_kwargs[0]
