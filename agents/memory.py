@@ -38,6 +38,8 @@ from covrl.rules.rays import RAY_DIRECTIONS, RAY_OF_MOVE
 
 #: Observation presets this module computes from the paper's observation (``local``: :mod:`covrl.agents.local_window`).
 AGENT_SIDE_OBSERVATIONS = ("egocentric", "local")
+#: Observations of the same size on every grid: a policy trained on them plays any grid.
+SIZE_FREE_OBSERVATIONS = ("local",)
 
 _MOVES = np.array(MOVES, dtype=np.int32)  # (4, 2) dx, dy per action
 _RAYS = np.array(RAY_DIRECTIONS, dtype=np.int32)  # (8, 2) dx, dy per ray

@@ -5,7 +5,8 @@ model under ``models/`` (sampling actions, and taking the most likely one), the 
 the classical ``rollout`` planner through a local simulator process. RESULTS.md then gives the
 paper's Tables 3 to 7 row by row, each beside covrl's model of the same algorithm, setting and
 step count, with the training time it took here and the training curves beside Tables 3 and 5;
-then the full table of every model and planner per set, with a GIF of a typical episode.
+then the full table of every model and planner per set, with a GIF of a typical episode; then
+the size-free models beside the classical planners on the larger grids and floors of ``scenarios/``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from covrl.evaluation.evaluate_cmd import load_model_agent, run_agents
 from covrl.evaluation.metrics import Summary, episode_metrics, summarize
 from covrl.evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
 from covrl.evaluation.report import format_markdown
+from covrl.rules.episode import episode_cap
 from covrl.rules.files import write_atomic
 from covrl.rules.scenarios import read_scenarios
 
@@ -60,17 +62,36 @@ class ModelInfo:
 
 
 
+#: The scenario sets beyond the paper's 9 x 9 grid (``scenarios/README.md``), by file: the size-free
+#: models, the random agent and the classical planners are evaluated on those in the folder.
+BEYOND_SETS: dict[str, str] = {
+    "grid16-obstacles16-100.jsonl": "16 x 16, 16 random obstacles (6%), 100 layouts",
+    "grid16-obstacles32-100.jsonl": "16 x 16, 32 random obstacles (12%), 100 layouts",
+    "grid32-obstacles61-50.jsonl": "32 x 32, 61 random obstacles (6%), 50 layouts",
+    "grid32-obstacles123-50.jsonl": "32 x 32, 123 random obstacles (12%), 50 layouts",
+    "rooms16-100.jsonl": "16 x 16 floors of rooms, 100 layouts",
+    "aisles16-100.jsonl": "16 x 16 floors of shelf aisles, 100 layouts",
+    "rooms32-50.jsonl": "32 x 32 floors of rooms, 50 layouts",
+    "aisles32-50.jsonl": "32 x 32 floors of shelf aisles, 50 layouts",
+}
+#: The built-in agents of every table: the random baseline and the classical planners.
+PAPER_BASELINES = ("random", "rollout")
+BEYOND_BASELINES = ("random", "frontier", "rollout")
+
+
 def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Path, num_envs: int = 64) -> Path:
     """Evaluate everything and write ``out`` (Markdown) and the episode GIFs under ``figures``.
 
-    The document has two parts: the paper's Tables 3 to 7, each row beside covrl's model of the
+    The document has three parts: the paper's Tables 3 to 7, each row beside covrl's model of the
     same algorithm, setting and step count (:mod:`covrl.evaluation.paper`), with training curves beside
-    the training tables; then every model and the classical planners on each scenario set.
+    the training tables; every model and the classical planners on each of the paper's sets; and,
+    on the :data:`BEYOND_SETS` present in ``scenarios_dir``, the size-free models beside the
+    classical planners.
 
     :return: the path written.
     """
+    from covrl.agents.memory import SIZE_FREE_OBSERVATIONS
     from covrl.agents.torch_settings import configure_torch
-    from covrl.evaluation.render import render_episode
 
     configure_torch()  # one thread, as in training: the simulator process needs the other core
     models = [ModelInfo.read(path) for path in sorted(models_dir.glob("*.zip"))]
@@ -78,39 +99,25 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
     summaries: dict[str, dict[str, Summary]] = {}  # set file -> agent label -> summary
     full_sections = []
     for table, (file, title) in TABLE_SETS.items():
-        scenarios = read_scenarios(scenarios_dir / file)
-        agents = [make_agent("random"), make_agent("rollout")]
-        for model in models:
-            agents.append(load_model_agent(model.path, deterministic=False, name=f"{model.name} (sampled)"))
-            agents.append(load_model_agent(model.path, deterministic=True, name=f"{model.name} (most likely action)"))
-        evaluations = run_agents(agents, scenarios, num_envs=num_envs)
-        by_agent, best = {}, None
-        for evaluation in evaluations:
-            metrics = [episode_metrics(e, scenarios[e.scenario]) for e in evaluation.episodes]
-            by_agent[evaluation.agent] = summarize(evaluation.agent, metrics)
-            if evaluation.agent not in ("random", "rollout"):
-                key = (by_agent[evaluation.agent].success, -by_agent[evaluation.agent].mean_steps)
-                if best is None or key > best[0]:
-                    best = (key, evaluation)
-        summaries[file] = by_agent
-        lines = [f"### {title.split(': ', 1)[1]} (`scenarios/{file}`)", "", format_markdown(list(by_agent.values())), ""]
-        if best is not None:
-            successes = sorted((e for e in best[1].episodes if e.success), key=lambda e: e.steps)
-            if successes:
-                typical = successes[len(successes) // 2]  # the median successful episode
-                gif = figures / f"{Path(file).stem}.gif"
-                render_episode(typical, scenarios[typical.scenario], gif)
-                lines += [f"A typical episode of {best[1].agent} (median length of its successes, {typical.steps} steps):", ""]
-                lines += [f"![{title}]({_link(gif, out)})", ""]
-        full_sections.append("\n".join(lines))
-        print(f"{file}: {len(scenarios)} layouts x {len(agents)} agents done", file=sys.stderr)
+        section, summaries[file] = _set_section(file, title.split(": ", 1)[1], PAPER_BASELINES, models,
+                                                scenarios_dir, out, figures, num_envs)  # fmt: skip
+        full_sections.append(section)
+    size_free = [m for m in models if m.observation in SIZE_FREE_OBSERVATIONS]
+    beyond: dict[str, dict[str, Summary]] = {}
+    beyond_sections = []
+    for file, title in BEYOND_SETS.items():
+        if (scenarios_dir / file).is_file():
+            section, beyond[file] = _set_section(file, title, BEYOND_BASELINES, size_free, scenarios_dir, out, figures,
+                                                 num_envs, strip=True)  # fmt: skip
+            beyond_sections.append(section)
 
     header = [
         "# Results",
         "",
         "Generated by `covrl results` from the models in `models/` (see `models/README.md` for how each was",
         "trained) and the scenario sets in `scenarios/`; every evaluation row is one episode per layout",
-        "through a simulator process, episode cap 500, sampled actions unless a row says otherwise",
+        "through a simulator process, episode cap 500 on the paper's 9 x 9 grid (beyond it the grid's cap,",
+        "`rules/episode.py`), sampled actions unless a row says otherwise",
         f"(`covrl eval --seed 0`). Evaluation took {time.time() - started:.0f} s. Columns: see the README's",
         "Evaluation section.",
         "",
@@ -128,7 +135,83 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
         else:
             paper_sections.append(_evaluation_table(table, models, summaries[TABLE_SETS[table][0]]))
     body = header + paper_sections + ["## Every model and the classical planners on each set", ""] + full_sections
+    if beyond:
+        body += _beyond_part(beyond, size_free) + beyond_sections
     return write_atomic(out, "\n".join(body) + "\n")
+
+
+def _set_section(
+    file: str, title: str, baselines: tuple[str, ...], models: list[ModelInfo], scenarios_dir: Path, out: Path,
+    figures: Path, num_envs: int, strip: bool = False,
+) -> tuple[str, dict[str, Summary]]:
+    """Evaluate the ``baselines`` and every model (sampled, and most likely action) on one set.
+
+    :param strip: show the typical episode as a PNG strip of snapshots (for long episodes on large
+        grids, whose GIF would weigh megabytes) instead of a GIF of every step.
+    :return: the set's Markdown section (its table, and a GIF or strip of the best learned agent's
+        median success), and each agent's summary by row label.
+    """
+    from covrl.evaluation.render import render_episode
+
+    scenarios = read_scenarios(scenarios_dir / file)
+    agents = [make_agent(name) for name in baselines]
+    for model in models:
+        agents.append(load_model_agent(model.path, deterministic=False, name=f"{model.name} (sampled)"))
+        agents.append(load_model_agent(model.path, deterministic=True, name=f"{model.name} (most likely action)"))
+    evaluations = run_agents(agents, scenarios, num_envs=num_envs)
+    by_agent, best = {}, None
+    for evaluation in evaluations:
+        metrics = [episode_metrics(e, scenarios[e.scenario]) for e in evaluation.episodes]
+        by_agent[evaluation.agent] = summarize(evaluation.agent, metrics)
+        if evaluation.agent not in baselines:
+            key = (by_agent[evaluation.agent].success, -by_agent[evaluation.agent].mean_steps)
+            if best is None or key > best[0]:
+                best = (key, evaluation)
+    lines = [f"### {title} (`scenarios/{file}`)", "", format_markdown(list(by_agent.values())), ""]
+    if best is not None:
+        successes = sorted((e for e in best[1].episodes if e.success), key=lambda e: e.steps)
+        if successes:
+            typical = successes[len(successes) // 2]  # the median successful episode
+            figure = figures / f"{Path(file).stem}.{'png' if strip else 'gif'}"
+            scenario = scenarios[typical.scenario]
+            render_episode(typical, scenario, figure, cell=max(8, 288 // scenario.width) if strip else 32)
+            lines += [f"A typical episode of {best[1].agent} (median length of its successes, {typical.steps} steps):", ""]
+            lines += [f"![{title}]({_link(figure, out)})", ""]
+    print(f"{file}: {len(scenarios)} layouts x {len(agents)} agents done", file=sys.stderr)
+    return "\n".join(lines), by_agent
+
+
+def _beyond_part(beyond: dict[str, dict[str, Summary]], size_free: list[ModelInfo]) -> list[str]:
+    """The heading of the beyond-9 x 9 part and its table of every agent on every set: success % /
+    mean steps, and the mean steps over ``rollout``'s on the same set."""
+    names = ", ".join(f"`{m.name}`" for m in size_free) or "none in this folder"
+    files = list(beyond)
+    lines = [
+        "## Beyond 9 x 9: larger grids and floors",
+        "",
+        "The models whose observation is the same on every grid (size-free: " + names + ") beside the",
+        "random agent and the classical planners `frontier` and `rollout`, on the larger sets of",
+        "`scenarios/README.md`, which no training run used. The episode cap is the grid's "
+        f"({episode_cap(16, 16):,} steps on",
+        f"16 x 16, {episode_cap(32, 32):,} on 32 x 32). Each cell: success % / mean steps, and the",
+        "mean steps over `rollout`'s where both covered every layout.",
+        "",
+        "| agent | " + " | ".join(f"`{Path(file).stem}`" for file in files) + " |",
+        "|---|" + "---|" * len(files),
+    ]
+    labels = list(dict.fromkeys(label for file in files for label in beyond[file]))
+    for label in labels:
+        cells = []
+        for file in files:
+            summary, rollout = beyond[file].get(label), beyond[file].get("rollout")
+            if summary is None:
+                cells.append("-")
+                continue
+            both = rollout is not None and label != "rollout" and summary.success == rollout.success == 100
+            ratio = f" ({summary.mean_steps / rollout.mean_steps:.2f}x)" if both else ""
+            cells.append(f"{summary.success:g} / {summary.mean_steps:.2f}{ratio}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def _paper_models(models: list[ModelInfo], algo: str, obstacles: int) -> list[ModelInfo]:
@@ -259,7 +342,9 @@ def add_results_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
         "results",
         help="regenerate RESULTS.md from the shipped models and the scenario sets",
         description="Evaluate every model in --models, the random agent and the rollout planner on the "
-        "paper's three scenario sets and write RESULTS.md beside the paper's numbers.",
+        "paper's three scenario sets and write RESULTS.md beside the paper's numbers; then the size-free "
+        "models (observation local) beside the random agent and the frontier and rollout planners on the "
+        "larger grids and floors of --scenarios.",
     )
     parser.add_argument("--models", default="models", metavar="DIR", help="folder of model zips (default %(default)s)")
     parser.add_argument("--scenarios", default="scenarios", metavar="DIR", help="folder of the scenario sets (default %(default)s)")

@@ -8,6 +8,7 @@ import sys
 
 from covrl.rules.scenarios import read_scenarios, write_scenarios
 from covrl.evaluation.paper import TABLE_SETS, TRAINING_TITLES
+from covrl.evaluation.results import BEYOND_SETS
 
 from conftest import REPO_ROOT
 
@@ -17,9 +18,11 @@ def test_results_tables_for_every_set(tmp_path):
     scenarios.mkdir()
     for file, _ in TABLE_SETS.values():  # the first three layouts of each repository set
         write_scenarios(scenarios / file, read_scenarios(REPO_ROOT / "scenarios" / file)[:3])
+    beyond = "grid16-obstacles16-100.jsonl"  # one of the larger sets, two of its layouts
+    write_scenarios(scenarios / beyond, read_scenarios(REPO_ROOT / "scenarios" / beyond)[:2])
     models = tmp_path / "models"
     models.mkdir()
-    for name in ("paper-ppo-500k.zip", "a2c-nsteps32-500k.zip"):
+    for name in ("paper-ppo-500k.zip", "a2c-nsteps32-500k.zip", "local-floor-planner.zip"):
         shutil.copy(REPO_ROOT / "models" / name, models / name)
     out = tmp_path / "RESULTS.md"
     done = subprocess.run(
@@ -29,6 +32,7 @@ def test_results_tables_for_every_set(tmp_path):
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     text = out.read_text()
+    _beyond_checks(text, beyond)
     for table, (file, title) in TABLE_SETS.items():
         assert f"### {title} (`scenarios/{file}`)" in text
     for title in TRAINING_TITLES.values():
@@ -48,3 +52,16 @@ def test_results_tables_for_every_set(tmp_path):
     # Table 1's own A2C is not in this folder: its row points at the variant of the same step count.
     assert "not trained with the paper's hyperparameters; a variant: `a2c-nsteps32-500k`" in rows["A2C 500k"]
     assert "not trained yet" in rows["A2C 300k"]  # no variant at 300k
+
+
+def _beyond_checks(text: str, beyond: str) -> None:
+    """The part beyond 9 x 9: only the set present, the size-free model beside the planners."""
+    part = text[text.index("## Beyond 9 x 9"):]
+    assert f"### {BEYOND_SETS[beyond]} (`scenarios/{beyond}`)" in part
+    assert sum(f"(`scenarios/{file}`)" in part for file in BEYOND_SETS) == 1  # the other sets are not in the folder
+    assert "| rollout | 2 | 100.0 |" in part and "| frontier | 2 |" in part
+    table = part[: part.index("### ")]  # every agent on every set, one cell each
+    summary = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[1] for line in table.splitlines() if line.startswith("| ")}
+    assert summary["rollout"].startswith("100 / ") and "x)" not in summary["rollout"]  # no ratio to itself
+    assert summary["local-floor-planner (sampled)"].endswith("x) |")  # its steps over rollout's
+    assert "paper-ppo-500k" not in part  # the paper's observation is sized for 9 x 9

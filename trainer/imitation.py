@@ -44,6 +44,7 @@ import torch
 from covrl.rules.bitgrid import bit_grid
 from covrl.agents.checkpoints import algorithm_class, read_settings, save_checkpoint
 from covrl.agents.local_window import QUANTUM
+from covrl.agents.memory import SIZE_FREE_OBSERVATIONS
 from covrl.agents.planners import RolloutPlanner
 from covrl.agents.robot_map import RobotMap
 from covrl.protocol.errors import ProtocolError
@@ -225,7 +226,7 @@ def run_imitation(
         raise UsageError("--steps, --rounds, --n-envs, --epochs, --batch-size and --lr must be positive")
     if observation not in ("egocentric", "local"):
         raise UsageError(f"--observation {observation!r}: choose egocentric or local")
-    if sizes and observation != "local":
+    if sizes and observation not in SIZE_FREE_OBSERVATIONS:
         raise UsageError("--sizes needs --observation local: the egocentric observation's size is the grid's")
     if floors and not sizes:
         raise UsageError("--floors needs --sizes: the floor sessions are drawn at each of those grid sizes")
