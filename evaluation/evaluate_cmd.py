@@ -12,15 +12,16 @@ an error line of its own while the other rows are evaluated.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from covrl.agents.batch import AGENTS, Agent, PolicyAgent, make_agent
 from covrl.evaluation.episodes import write_trajectories
-from covrl.evaluation.metrics import episode_metrics, summarize
+from covrl.evaluation.metrics import Summary, episode_metrics, summarize
 from covrl.evaluation.report import format_table, write_csv
 from covrl.evaluation.runner import Evaluation, SessionLike, evaluate
 from covrl.rules.episode import episode_cap
@@ -59,6 +60,9 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     parser.add_argument("--max-steps", type=int, metavar="N", help="episode cap (default: the grid's, 500 steps per 81 cells rounded up: the paper's 500 on 9 x 9)")
     parser.add_argument("--initial-coverage", choices=("start", "window"), default="start", help="coverage at reset for built-in agents (default %(default)s, the paper's); policies use their training setting")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random agent and of policies' sampled actions (default %(default)s)")
+    parser.add_argument("--repeat", type=int, default=1, metavar="N",
+                        help="evaluate each agent N times, with seeds --seed, --seed + 1, ...: one row per seed, then "
+                        "each agent's mean and range over them (the sampled moves differ, the layouts do not; default 1)")  # fmt: skip
     parser.set_defaults(func=run_eval, agents=None)
     return parser
 
@@ -79,14 +83,15 @@ def run_eval(args: argparse.Namespace) -> int:
         return _usage("give at least one --model PATH or --agent NAME (see --list-agents)")
     if not args.scenarios:
         return _usage("give --scenarios FILE, e.g. --scenarios scenarios/open-100.jsonl")
-    if args.num_envs < 1 or (args.max_steps is not None and args.max_steps < 1):
-        return _usage("--num-envs and --max-steps must be positive")
+    if args.num_envs < 1 or args.repeat < 1 or (args.max_steps is not None and args.max_steps < 1):
+        return _usage("--num-envs, --repeat and --max-steps must be positive")
     try:
         scenarios = read_scenarios(args.scenarios)
         sizes = {(s.width, s.height) for s in scenarios}
         if len(sizes) > 1:
             raise ValueError(f"{args.scenarios} mixes grid sizes {sorted(sizes)}; use one size per file")
-        agents = [_build_agent(kind, value, args) for kind, value in args.agents]
+        seeds = range(args.seed, args.seed + args.repeat)
+        agents = [_build_agent(kind, value, args, seed) for kind, value in args.agents for seed in seeds]
     except (OSError, ValueError) as exc:
         return _usage(str(exc))
     cap = episode_cap(scenarios[0].width, scenarios[0].height) if args.max_steps is None else args.max_steps
@@ -110,6 +115,8 @@ def run_eval(args: argparse.Namespace) -> int:
     print(f"{args.scenarios}: {len(scenarios)} scenarios, one episode each, max {cap} steps")
     if summaries:
         print(format_table(summaries))
+    if args.repeat > 1:
+        print(format_repeats(summaries))
     for failure in failed:  # the rows that could not be evaluated, one line each
         print(f"covrl eval: {failure.agent}: not evaluated: {failure.message}", file=sys.stderr)
     if args.csv:
@@ -124,12 +131,36 @@ def _usage(message: str) -> int:
     return 2
 
 
-def _build_agent(kind: str, value: str, args: argparse.Namespace) -> Agent:
+def _build_agent(kind: str, value: str, args: argparse.Namespace, seed: int) -> Agent:
+    """The agent of one ``--model`` or ``--agent``, drawing with ``seed``; its label names the seed under ``--repeat``."""
+    name = value if args.repeat == 1 else f"{value} {_SEED_TAG.format(seed)}"
     if kind == "agent":
-        agent = make_agent(value, seed=args.seed)
+        agent = make_agent(value, seed=seed)
         agent.initial_coverage = args.initial_coverage
+        agent.name = name
         return agent
-    return load_model_agent(value, deterministic=args.deterministic, name=value, seed=args.seed)
+    return load_model_agent(value, deterministic=args.deterministic, name=name, seed=seed)
+
+
+#: How a row label names its seed under ``--repeat``, and the pattern that takes it off again.
+_SEED_TAG = "[seed {}]"
+_SEED_LABEL = re.compile(r" \[seed -?\d+\]$")
+
+
+def format_repeats(summaries: Sequence[Summary]) -> str:
+    """One line per agent of the ``--repeat`` rows (labels ending in ``[seed N]``): the mean,
+    lowest and highest success % and mean steps over its seeds."""
+    groups: dict[str, list[Summary]] = {}
+    for summary in summaries:
+        groups.setdefault(_SEED_LABEL.sub("", summary.agent), []).append(summary)
+    lines = []
+    for name, group in groups.items():
+        success, steps = [s.success for s in group], [s.mean_steps for s in group]
+        lines.append(
+            f"{name}: over {len(group)} seeds, success {sum(success) / len(group):.2f}% ({min(success):g}-{max(success):g}), "
+            f"mean steps {sum(steps) / len(group):.2f} ({min(steps):.2f}-{max(steps):.2f})"
+        )
+    return "\n".join(lines)
 
 
 def load_model_agent(

@@ -150,6 +150,23 @@ def test_eval_with_a_checkpoint_queries_the_policy_on_the_batch(evaluated, tmp_p
     assert sorted(int(r["scenario"]) for r in policy_rows) == list(range(10))
 
 
+def test_eval_repeat_gives_one_row_per_seed_and_their_mean(evaluated, capsys):
+    code = main(["eval", "--agent", "random", "--agent", "rollout", "--scenarios", str(evaluated["file"]),
+                 "--num-envs", "4", "--max-steps", "120", "--seed", "3", "--repeat", "2"])  # fmt: skip
+    assert code == 0
+    out = capsys.readouterr().out
+    _, rows = table_rows(out)
+    labels = [" ".join(row[:-10]) for row in rows]  # the ten columns after the label are numbers
+    assert labels == ["random [seed 3]", "random [seed 4]", "rollout [seed 3]", "rollout [seed 4]"]
+    random_steps = [float(row[-8]) for row in rows[:2]]
+    assert random_steps[0] != random_steps[1]  # another seed, other moves
+    assert rows[2][-10:] == rows[3][-10:]  # the planner draws nothing
+    line = next(line for line in out.splitlines() if line.startswith("random: over 2 seeds"))
+    assert f"mean steps {sum(random_steps) / 2:.2f} ({min(random_steps):.2f}-{max(random_steps):.2f})" in line
+    assert main(["eval", "--agent", "random", "--scenarios", str(evaluated["file"]), "--repeat", "0"]) == 2
+    assert "--repeat" in capsys.readouterr().err
+
+
 def test_the_runner_plays_every_scenario_exactly_once_with_fewer_envs_than_scenarios():
     rng = np.random.default_rng(11)
     scenarios = [random_layout(rng, 7, 5, 3, completable=True) for _ in range(7)]
