@@ -60,8 +60,6 @@ class ModelInfo:
         )
 
 
-
-
 #: The scenario sets beyond the paper's 9 x 9 grid (``scenarios/README.md``), by file: the size-free
 #: models, the random agent and the classical planners are evaluated on those in the folder.
 BEYOND_SETS: dict[str, str] = {
@@ -74,7 +72,8 @@ BEYOND_SETS: dict[str, str] = {
     "rooms32-50.jsonl": "32 x 32 floors of rooms, 50 layouts",
     "aisles32-50.jsonl": "32 x 32 floors of shelf aisles, 50 layouts",
 }
-#: The built-in agents of every table: the random baseline and the classical planners.
+#: The built-in agents beside the models: the random baseline and the classical planners, on the
+#: paper's sets and beyond 9 x 9.
 PAPER_BASELINES = ("random", "rollout")
 BEYOND_BASELINES = ("random", "frontier", "rollout")
 
