@@ -200,6 +200,28 @@ def _update(rows: list[dict[str, Any]]) -> list[str]:
     ]
 
 
+def _exp1(rows: list[dict[str, Any]]) -> list[str]:
+    row = rows[0]
+    update = "the minibatch step compiled, once before timing" if row["compiled"] else "SB3's own update"
+    ways = (("lookahead", "through Zenoh, lookahead"), ("in_process", "in-process"))
+    body = [[label, f"{row[kind]['seconds']:,.1f}", f"{row[kind]['rollout_seconds']:,.1f}", _int(row[kind]["fps"])]
+            for kind, label in ways]  # fmt: skip
+    body.append(["ratio (through Zenoh / in-process)", _ratio(row["ratio"]),
+                 _ratio(row["lookahead"]["rollout_seconds"] / row["in_process"]["rollout_seconds"]), ""])  # fmt: skip
+    return [
+        "## The paper's Exp 1, whole",
+        "",
+        f"PPO with Table 2 on the open 9 x 9 grid, one environment, {row['steps']:,} steps, as `covrl train` "
+        "runs it (fused Adam; "
+        f"{update}; torch on "
+        "one thread): through Zenoh with `--lookahead` (the fastest way for one environment above), then "
+        "in-process (the world in the trainer's process). One run of each (`benchmarks/exp1.py`).",
+        "",
+        *_table(["way", "wall time (s)", "of which rollouts (s)", "fps"], body),
+        "",
+    ]
+
+
 def render(results: dict[str, Any]) -> str:
     """The Markdown report of ``results`` (as built by :func:`covrl.benchmarks.cli.run_bench`).
 
@@ -216,7 +238,7 @@ def render(results: dict[str, Any]) -> str:
         lines += ["**Quick run**: short loops, smoke-test numbers only.", ""]
     lines += _machine(results) + _targets(results)
     suites = results["suites"]
-    for name, section in (("sim", _sim), ("channel", _channel), ("train", _train), ("gym", _gym), ("update", _update)):
+    for name, section in (("sim", _sim), ("channel", _channel), ("train", _train), ("gym", _gym), ("update", _update), ("exp1", _exp1)):
         if suites.get(name):
             lines += section(suites[name])
     if PROFILE_NOTES.exists():

@@ -1,4 +1,4 @@
-"""The performance targets of issue 6, checked against a run's results (never in tests)."""
+"""The performance targets of issues 6 and 15, checked against a run's results (never in tests)."""
 
 from __future__ import annotations
 
@@ -68,5 +68,10 @@ def evaluate(suites: dict[str, Any]) -> list[dict[str, Any]]:
     targets.append(
         _check("16 envs: gymnasium.make_vec / RemoteVecEnv env-steps/s", ">= 0.9x",
                make_vec and make_vec["over_remote_vec_env"], at_least=0.9)  # fmt: skip
+    )
+    exp1 = next(iter(suites.get("exp1", [])), None)
+    targets.append(
+        _check("Exp 1 (PPO, 500k steps) wall time: through Zenoh / in-process", "<= 1.0x",
+               exp1 and exp1["ratio"], at_most=1.0)  # fmt: skip
     )
     return [asdict(target) for target in targets]

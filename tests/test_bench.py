@@ -68,3 +68,17 @@ def test_channel_suite_json() -> None:
     measured = {t["name"]: t for t in results["targets"]}
     assert measured["1 env: remote step p50 / raw echo p50"]["met"] in (True, False)
     assert measured["64 envs: remote / in-process env-steps/s"]["value"] > 0
+
+
+def test_exp1_suite_json() -> None:
+    results = run_bench("exp1")
+    assert_common(results, "exp1")
+    (row,) = results["suites"]["exp1"]
+    assert row["steps"] == 128 and row["obstacles"] == 0 and row["compiled"] is False  # quick: SB3's own update
+    for kind in ("lookahead", "in_process"):
+        assert row[kind]["timesteps"] == 128  # two rollouts of 64 steps, one environment
+        assert 0 < row[kind]["rollout_seconds"] <= row[kind]["seconds"]
+        assert row[kind]["fps"] == pytest.approx(128 / row[kind]["seconds"])
+    assert row["ratio"] == pytest.approx(row["lookahead"]["seconds"] / row["in_process"]["seconds"])
+    measured = {t["name"]: t for t in results["targets"]}
+    assert measured["Exp 1 (PPO, 500k steps) wall time: through Zenoh / in-process"]["value"] == pytest.approx(row["ratio"])
