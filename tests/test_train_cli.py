@@ -120,7 +120,7 @@ def test_a2c_run_interrupted_by_ctrl_c_prints_a_resume_command_that_works(sim_se
     run = tmp_path / "a2c-run"
     process = start_covrl_train(
         "--algo", "a2c", "--steps", "10000000", "--n-envs", "2", "--save-every", "200",
-        "--connect", endpoint, "--sim", sim_id, "--out", str(run),
+        "--connect", endpoint, "--sim", sim_id, "--out", str(run), "--reconnect", "--reconnect-timeout", "30", "--no-overlap",
     )  # fmt: skip
     wait_for_file(run / "checkpoints", "step_*.zip", process)
     process.send_signal(signal.SIGINT)
@@ -135,6 +135,8 @@ def test_a2c_run_interrupted_by_ctrl_c_prints_a_resume_command_that_works(sim_se
     command = shlex.split(line.split("resume with: ")[1])
     assert command[:4] == ["covrl", "train", "--resume", str(checkpoint)]
     assert command[command.index("--connect") + 1] == endpoint and command[command.index("--sim") + 1] == sim_id
+    assert "--reconnect" in command and command[command.index("--reconnect-timeout") + 1] == "30"  # how the run went on, too
+    assert "--no-overlap" in command and "--lookahead" not in command
     target = model.num_timesteps + 100
     command[command.index("--steps") + 1] = str(target)  # the printed command, shortened
     resumed = covrl_train(*command[2:])

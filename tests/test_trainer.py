@@ -6,6 +6,7 @@ Environments talk to real simulator processes over real Zenoh on loopback (conft
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -23,7 +24,7 @@ from covrl.trainer.callbacks import CoverageStatsCallback, MilestoneCheckpointCa
 from covrl.trainer.remote_env import info_at, infos_at
 from covrl.trainer.hyperparams import HyperparamError, default_hyperparams, parse_value, resolve_hyperparams
 from covrl.sim_server.in_process import InProcessClient
-from covrl.trainer.train import layout_seed, resumed_seed
+from covrl.trainer.train import layout_seed, resume_command, resumed_seed, run_flags
 from covrl.trainer.vec_env import split_envs
 
 
@@ -381,3 +382,13 @@ def test_training_without_distribution_checks_learns_the_same_parameters():
         torch.distributions.Distribution.set_default_validate_args(validate)
     assert not all(np.array_equal(a, b) for a, b in zip(initial, checked))  # training moved them
     assert all(np.array_equal(a, b) for a, b in zip(checked, unchecked))
+
+
+def test_the_resume_command_keeps_how_the_run_went_on():
+    assert run_flags() == []  # the defaults say nothing
+    flags = run_flags(reconnect=True, lookahead=True, overlap=False, compile_update=False, eval_scenarios="s.jsonl", eval_every=1000)
+    assert flags == ["--reconnect", "--lookahead", "--no-compile", "--eval-scenarios", "s.jsonl", "--eval-every", "1000"]
+    assert run_flags(overlap=False, compile_update=True) == ["--no-overlap", "--compile"]
+    command = resume_command(Path("run/step_1.zip"), 4096, 1, None, [], False, None, "auto", 500, flags)
+    assert command == ("covrl train --resume run/step_1.zip --steps 4096 --n-envs 1 --save-every 500 --reconnect --lookahead "
+                       "--no-compile --eval-scenarios s.jsonl --eval-every 1000")  # fmt: skip

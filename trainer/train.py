@@ -153,8 +153,10 @@ def resume_command(
     zenoh_config: str | None,
     device: str,
     save_every: int | None,
+    flags: list[str] | tuple[str, ...] = (),
 ) -> str:
     """
+    :param flags: the run's other options, as :func:`run_flags` gives them.
     :return: the shell command that resumes training from ``checkpoint`` with the same options.
     """
     parts = ["covrl", "train", "--resume", str(checkpoint), "--steps", str(steps), "--n-envs", str(n_envs)]
@@ -171,7 +173,36 @@ def resume_command(
         parts += ["--device", device]
     if save_every is not None:
         parts += ["--save-every", str(save_every)]
-    return shlex.join(parts)
+    return shlex.join([*parts, *flags])
+
+
+def run_flags(
+    reconnect: bool = False,
+    reconnect_timeout: float = 120.0,
+    overlap: bool = True,
+    lookahead: bool = False,
+    compile_update: bool | None = None,
+    eval_scenarios: str | Path | None = None,
+    eval_every: int | None = None,
+) -> list[str]:
+    """The ``covrl train`` options that say how a run goes on (not what it trains), where not the defaults.
+
+    :return: e.g. ``["--reconnect", "--lookahead"]``, for :func:`resume_command`.
+    """
+    flags = ["--reconnect"] if reconnect else []
+    if reconnect and reconnect_timeout != 120.0:
+        flags += ["--reconnect-timeout", f"{reconnect_timeout:g}"]
+    if lookahead:
+        flags.append("--lookahead")
+    elif not overlap:
+        flags.append("--no-overlap")
+    if compile_update is not None:
+        flags.append("--compile" if compile_update else "--no-compile")
+    if eval_scenarios is not None:
+        flags += ["--eval-scenarios", str(eval_scenarios)]
+        if eval_every is not None:
+            flags += ["--eval-every", str(eval_every)]
+    return flags
 
 
 def find_simulators(endpoint: Endpoints, zenoh_config: str | None = None, timeout: float = 5.0) -> list[str]:
@@ -537,7 +568,8 @@ def run_training(
                 progress.on_training_end()
                 saved = save(step_checkpoint_name(model.num_timesteps))
                 command = resume_command(
-                    saved, steps, n_envs, connect, sim_ids, all_sims, zenoh_config, device, save_every
+                    saved, steps, n_envs, connect, sim_ids, all_sims, zenoh_config, device, save_every,
+                    run_flags(reconnect, reconnect_timeout, overlap, lookahead, compile_update, eval_scenarios, eval_every),
                 )
                 names = sims.names
                 stop = _stopped(exc, names, model.num_timesteps, saved, command)
