@@ -100,6 +100,10 @@ class TrainResult:
 _CARRIED_SETTINGS = ("imitation",)
 
 
+#: Seconds ``--reconnect`` waits for a simulator by default.
+RECONNECT_TIMEOUT = 120.0
+
+
 def default_steps(obstacles: int | list[int]) -> int:
     """
     :return: the paper's training length: 500k steps without obstacles (Exp 1), 40M with (Exp 2).
@@ -178,7 +182,7 @@ def resume_command(
 
 def run_flags(
     reconnect: bool = False,
-    reconnect_timeout: float = 120.0,
+    reconnect_timeout: float = RECONNECT_TIMEOUT,
     overlap: bool = True,
     lookahead: bool = False,
     compile_update: bool | None = None,
@@ -190,7 +194,7 @@ def run_flags(
     :return: e.g. ``["--reconnect", "--lookahead"]``, for :func:`resume_command`.
     """
     flags = ["--reconnect"] if reconnect else []
-    if reconnect and reconnect_timeout != 120.0:
+    if reconnect and reconnect_timeout != RECONNECT_TIMEOUT:
         flags += ["--reconnect-timeout", f"{reconnect_timeout:g}"]
     if lookahead:
         flags.append("--lookahead")
@@ -380,7 +384,7 @@ def run_training(
     height: int | None = None,
     milestones: list[int] | None = None,
     reconnect: bool = False,
-    reconnect_timeout: float = 120.0,
+    reconnect_timeout: float = RECONNECT_TIMEOUT,
     verbose: int = 1,
     eval_scenarios: str | Path | None = None,
     eval_every: int | None = None,
