@@ -243,6 +243,12 @@ def test_lookahead_on_a_simulator_without_the_capability_is_refused_before_any_s
     code, _, err = covrl_in_process(capfd, "train", "--algo", "ppo", "--steps", "64", "--connect", endpoint, "--sim", sim_id,
                                     "--lookahead", "--out", str(tmp_path / "run"))
     assert code == 2 and "does not list the 'lookahead' capability" in err
+    # Without --lookahead, one environment trains on it the plain way (lookahead is only a default where offered).
+    done = subprocess.run([sys.executable, "-m", "covrl", "train", "--algo", "ppo", "--steps", "64", "--connect", endpoint,
+                           "--sim", sim_id, "--set", "n_steps=32", "batch_size=32", "n_epochs=1", "--out", str(tmp_path / "plain")],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "training ppo on 1 env(s), 0 obstacles" in done.stdout and "answered from lookaheads" not in done.stdout
 
 
 def test_covrl_train_connects_to_several_endpoints_in_one_session_and_trains_over_both_simulators(sims, tmp_path):

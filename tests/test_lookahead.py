@@ -137,15 +137,18 @@ def test_covrl_train_lookahead_steps_through_lookahead_sessions(tmp_path, sim_se
     from covrl.trainer import train as train_module
 
     parser = build_parser()
-    assert parser.parse_args(["train", "--algo", "a2c"]).lookahead is False
+    assert parser.parse_args(["train", "--algo", "a2c"]).lookahead is None  # decided by the run (default_lookahead)
     assert parser.parse_args(["train", "--algo", "a2c", "--lookahead"]).lookahead is True
+    assert parser.parse_args(["train", "--algo", "a2c", "--no-lookahead"]).lookahead is False
     endpoint, sim_id = sim_server
-    sessions = []
+    sessions, ways = [], []
     real_open = train_module.open_simulators
 
     def open_and_keep_sessions(*args, **kwargs):
         sims = real_open(*args, **kwargs)
-        sessions.extend(sims.env.venv.sessions)  # the RobotMemoryVecEnv's RemoteVecEnv's
+        ways.append(sims.lookahead)
+        if hasattr(sims.env, "venv"):  # one RobotMemoryVecEnv (not the overlapped groups)
+            sessions.extend(sims.env.venv.sessions)  # its RemoteVecEnv's
         return sims
 
     monkeypatch.setattr(train_module, "open_simulators", open_and_keep_sessions)
@@ -154,3 +157,10 @@ def test_covrl_train_lookahead_steps_through_lookahead_sessions(tmp_path, sim_se
     assert result.num_timesteps == 64 and result.model_path.is_file()
     assert len(sessions) == 1 and isinstance(sessions[0], LookaheadSession)
     assert sessions[0].answered_ahead > 0
+
+    # Unless told, one environment steps through lookaheads and more than one does not.
+    for n_envs in (1, 2):
+        train_module.run_training(algo="a2c", steps=32, n_envs=n_envs, connect=endpoint, sim_id=sim_id, seed=0,
+                                  out=tmp_path / f"auto-{n_envs}", overrides=["n_steps=8"], verbose=0)  # fmt: skip
+    assert ways == [True, True, False]
+    assert len(sessions) == 2 and isinstance(sessions[1], LookaheadSession)  # the 1-env run's; 2 envs: overlapped groups

@@ -389,6 +389,7 @@ def test_the_resume_command_keeps_how_the_run_went_on():
     flags = run_flags(reconnect=True, lookahead=True, overlap=False, compile_update=False, eval_scenarios="s.jsonl", eval_every=1000)
     assert flags == ["--reconnect", "--lookahead", "--no-compile", "--eval-scenarios", "s.jsonl", "--eval-every", "1000"]
     assert run_flags(overlap=False, compile_update=True) == ["--no-overlap", "--compile"]
+    assert run_flags(lookahead=False, overlap=False) == ["--no-lookahead", "--no-overlap"]
     command = resume_command(Path("run/step_1.zip"), 4096, 1, None, [], False, None, "auto", 500, flags)
     assert command == ("covrl train --resume run/step_1.zip --steps 4096 --n-envs 1 --save-every 500 --reconnect --lookahead "
                        "--no-compile --eval-scenarios s.jsonl --eval-every 1000")  # fmt: skip

@@ -108,10 +108,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--overlap", action=argparse.BooleanOptionalAction, default=True,
                         help="overlapped rollouts: the simulator steps one group of environments while the policy "
                         "acts for another, the same training as the synchronous loop (default: on; --no-overlap: off)")
-    parser.add_argument("--lookahead", action="store_true",
+    parser.add_argument("--lookahead", action=argparse.BooleanOptionalAction, default=None,
                         help="answer each step from the simulator's previous reply, which predicts the next step "
                         "for every action (protocol 1.4), and send it without waiting: the simulator steps while "
-                        "the policy runs, for one environment too; the same training; replaces --overlap")
+                        "the policy runs, for one environment too; the same training; replaces --overlap "
+                        "(default: on for one environment on a simulator that offers it; --no-lookahead: off)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                         help="PPO: compile each minibatch step (loss, gradient, clipping, Adam) with torch.compile, "
                         "the same update about 3.5x faster with the paper's batch of 64, after up to a minute of "

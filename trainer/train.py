@@ -184,7 +184,7 @@ def run_flags(
     reconnect: bool = False,
     reconnect_timeout: float = RECONNECT_TIMEOUT,
     overlap: bool = True,
-    lookahead: bool = False,
+    lookahead: bool | None = None,
     compile_update: bool | None = None,
     eval_scenarios: str | Path | None = None,
     eval_every: int | None = None,
@@ -196,9 +196,9 @@ def run_flags(
     flags = ["--reconnect"] if reconnect else []
     if reconnect and reconnect_timeout != RECONNECT_TIMEOUT:
         flags += ["--reconnect-timeout", f"{reconnect_timeout:g}"]
-    if lookahead:
-        flags.append("--lookahead")
-    elif not overlap:
+    if lookahead is not None:
+        flags.append("--lookahead" if lookahead else "--no-lookahead")
+    if not overlap and not lookahead:
         flags.append("--no-overlap")
     if compile_update is not None:
         flags.append("--compile" if compile_update else "--no-compile")
@@ -273,6 +273,7 @@ class Simulators:
     env: VecEnv
     local: LocalSimulator | None
     closer: contextlib.ExitStack
+    lookahead: bool = False  # the steps are answered from the simulators' lookaheads
 
     @property
     def names(self) -> str:
@@ -293,7 +294,7 @@ def open_simulators(
     timeout: float = 5.0,
     verbose: int = 1,
     overlap: bool = False,
-    lookahead: bool = False,
+    lookahead: bool | None = False,
 ) -> Simulators:
     """
     Start a local simulator (when neither ``connect`` nor ``zenoh_config`` says where simulators
@@ -311,7 +312,8 @@ def open_simulators(
     :param overlap: split the environments into groups (:func:`covrl.trainer.overlap.overlap_groups`,
         one session per group and simulator) for overlapped rollouts; False: one RemoteVecEnv.
     :param lookahead: one RemoteVecEnv whose steps are answered from the simulators' lookaheads
-        (:mod:`covrl.protocol.lookahead`); takes the place of ``overlap``.
+        (:mod:`covrl.protocol.lookahead`); takes the place of ``overlap``. ``None``: as
+        :func:`default_lookahead` says.
     :return: everything opened (the caller closes it).
     :raises UsageError: ``n_envs`` is fewer than the simulators.
     :raises protocol.errors.SimulatorUnreachable: when a simulator is not found.
@@ -331,6 +333,8 @@ def open_simulators(
             raise UsageError(f"--n-envs {n_envs} is fewer than the {len(clients)} simulators to use")
         settings, observation = simulator_settings(env_kwargs), env_kwargs.get("observation", "paper")
 
+        if lookahead is None:
+            lookahead = default_lookahead(n_envs, clients)
         overlap = overlap and not lookahead
 
         def make_env(share: int, offset: int) -> VecEnv:  # environments offset.. of the run
@@ -341,7 +345,17 @@ def open_simulators(
 
         env = split_groups(n_envs, overlap_groups(n_envs, len(clients)), make_env) if overlap else make_env(n_envs, 0)
         stack.callback(env.close)
-        return Simulators(endpoint, clients, env, local, stack.pop_all())
+        return Simulators(endpoint, clients, env, local, stack.pop_all(), lookahead)
+
+
+def default_lookahead(n_envs: int, clients: list[SimClient]) -> bool:
+    """Whether a run answers its steps from lookaheads unless told: with one environment (where
+    nothing can overlap) on a simulator that lists the ``lookahead`` capability (PROTOCOL.md 4.7).
+
+    With one environment it is the fastest way through Zenoh (BENCHMARKS.md); with more, the
+    overlapped collector is as fast or faster, and the lookahead adds work to the simulator.
+    """
+    return n_envs == 1 and all("lookahead" in (client.hello.get("capabilities") or []) for client in clients)
 
 
 def wait_for_simulators(open_again: Callable[[float], Simulators], timeout: float) -> tuple[Simulators | None, str]:
@@ -389,7 +403,7 @@ def run_training(
     eval_scenarios: str | Path | None = None,
     eval_every: int | None = None,
     overlap: bool = True,
-    lookahead: bool = False,
+    lookahead: bool | None = None,
     compile_update: bool | None = None,
 ) -> TrainResult:
     """
@@ -437,6 +451,7 @@ def run_training(
         SB3's synchronous loop.
     :param lookahead: steps answered from the simulators' lookaheads while their requests are in
         flight (:mod:`covrl.protocol.lookahead`, protocol 1.4); the same training; takes the place of ``overlap``.
+        ``None``: with one environment on simulators that offer it (:func:`default_lookahead`).
     :param compile_update: PPO's minibatch step compiled by ``torch.compile``
         (:mod:`covrl.trainer.compiled_update`: the same update, faster); False: SB3's ``train()``;
         ``None``: compile when at least 300k steps are left (compiling takes up to a minute).
@@ -557,7 +572,8 @@ def run_training(
         checkpoints = MilestoneCheckpointCallback(save, milestones, save_every)
         progress = ProgressCallback(steps, stats, lines=10 if verbose else 0)
         started, steps_at_start = time.time(), model.num_timesteps
-        _say(verbose, f"training {algo} on {n_envs} env(s), {env_kwargs['obstacles']} obstacles, "
+        way = " (steps answered from lookaheads)" if sims.lookahead else ""
+        _say(verbose, f"training {algo} on {n_envs} env(s){way}, {env_kwargs['obstacles']} obstacles, "
                       f"from {model.num_timesteps} to {steps} steps; run directory {run_dir}")  # fmt: skip
         reconnects = 0
         while model.num_timesteps < steps:
