@@ -7,9 +7,8 @@ kernel; the minibatch step compiled, :mod:`covrl.trainer.compiled_update`, as ``
 for 300k steps or more; torch on one thread), twice:
 
 - ``lookahead``: through Zenoh to a ``python -m covrl.sim_server serve`` process, each step
-  answered from the simulator's previous reply while its request is in flight
-  (``covrl train --lookahead``, the fastest way through Zenoh for one environment in the
-  ``train`` suite);
+  answered from the simulator's previous reply while its request is in flight (what
+  ``covrl train`` does for one environment, the fastest way through Zenoh in the ``train`` suite);
 - ``in_process``: the same :class:`~covrl.trainer.vec_env.RemoteVecEnv` over
   :class:`~covrl.sim_server.in_process.InProcessClient` (the world in the trainer's process).
 
