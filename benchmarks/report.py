@@ -212,11 +212,9 @@ def _exp1(rows: list[dict[str, Any]]) -> list[str]:
         "## The paper's Exp 1, whole",
         "",
         f"PPO with Table 2 on the open 9 x 9 grid, one environment, {row['steps']:,} steps, as `covrl train` "
-        "runs it (fused Adam; "
-        f"{update}; torch on "
-        "one thread): through Zenoh with lookahead replies (`covrl train`'s default for one environment, the fastest "
-        "way above), then "
-        "in-process (the world in the trainer's process). One run of each (`benchmarks/exp1.py`).",
+        f"runs it (fused Adam; {update}; torch on one thread): through Zenoh with lookahead replies "
+        "(`covrl train`'s default for one environment, the fastest way above), then in-process (the world "
+        "in the trainer's process). One run of each (`benchmarks/exp1.py`).",
         "",
         *_table(["way", "wall time (s)", "of which rollouts (s)", "fps"], body),
         "",

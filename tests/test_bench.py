@@ -70,9 +70,13 @@ def test_channel_suite_json() -> None:
     assert measured["64 envs: remote / in-process env-steps/s"]["value"] > 0
 
 
-def test_exp1_suite_json() -> None:
-    results = run_bench("exp1")
-    assert_common(results, "exp1")
+def test_exp1_suite_json_and_report(tmp_path: Path) -> None:
+    out = tmp_path / "bench.md"
+    command = [sys.executable, "-m", "covrl", "bench", "exp1", "--quick", "--json", "--out", str(out)]
+    done = subprocess.run(command, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    results = json.loads(done.stdout)
+    assert list(results["suites"]) == ["exp1"]
     (row,) = results["suites"]["exp1"]
     assert row["steps"] == 128 and row["obstacles"] == 0 and row["compiled"] is False  # quick: SB3's own update
     for kind in ("lookahead", "in_process"):
@@ -82,3 +86,6 @@ def test_exp1_suite_json() -> None:
     assert row["ratio"] == pytest.approx(row["lookahead"]["seconds"] / row["in_process"]["seconds"])
     measured = {t["name"]: t for t in results["targets"]}
     assert measured["Exp 1 (PPO, 500k steps) wall time: through Zenoh / in-process"]["value"] == pytest.approx(row["ratio"])
+    markdown = out.read_text()
+    assert "## The paper's Exp 1, whole" in markdown and "one environment, 128 steps" in markdown
+    assert "| through Zenoh, lookahead |" in markdown and "| in-process |" in markdown
