@@ -129,6 +129,11 @@ class LookaheadSession:
         return f"LookaheadSession({self.session!r}, answered_ahead={self.answered_ahead}, waited={self.waited})"
 
 
+def offers_lookahead(client: Any) -> bool:
+    """Whether ``client``'s simulator lists the ``lookahead`` capability in its ``hello`` (PROTOCOL.md 4.7)."""
+    return "lookahead" in ((getattr(client, "hello", None) or {}).get("capabilities") or [])
+
+
 def create_lookahead_session(client: Any, **settings: Any) -> LookaheadSession:
     """Open a session with the ``lookahead`` setting on ``client``'s simulator.
 
@@ -137,8 +142,7 @@ def create_lookahead_session(client: Any, **settings: Any) -> LookaheadSession:
     :raises ValueError: when the simulator does not list the ``lookahead`` capability (a simulator
         older than protocol 1.4, another implementation, or one in this process)
     """
-    capabilities = (getattr(client, "hello", None) or {}).get("capabilities") or []
-    if "lookahead" not in capabilities:
+    if not offers_lookahead(client):
         sim = getattr(client, "sim_id", None) or type(client).__name__
         raise ValueError(
             f"simulator {sim} does not list the 'lookahead' capability (PROTOCOL.md 4.7, protocol 1.4): "

@@ -34,6 +34,7 @@ from covrl.agents.memory import AGENT_SIDE_OBSERVATIONS
 from covrl.protocol.client import SimClient, discover_simulators
 from covrl.protocol.errors import ProtocolError, RequestTimeout, SimulatorLost
 from covrl.protocol.local import LocalSimulator, SimulatorStartError
+from covrl.protocol.lookahead import offers_lookahead
 from covrl.protocol.transport import open_zenoh
 from covrl.protocol.version import PROTOCOL_VERSION
 from covrl.rules.files import write_atomic
@@ -355,7 +356,7 @@ def default_lookahead(n_envs: int, clients: list[SimClient]) -> bool:
     With one environment it is the fastest way through Zenoh (BENCHMARKS.md); with more, the
     overlapped collector is as fast or faster, and the lookahead adds work to the simulator.
     """
-    return n_envs == 1 and all("lookahead" in (client.hello.get("capabilities") or []) for client in clients)
+    return n_envs == 1 and all(offers_lookahead(client) for client in clients)
 
 
 def wait_for_simulators(open_again: Callable[[float], Simulators], timeout: float) -> tuple[Simulators | None, str]:
