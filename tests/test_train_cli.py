@@ -22,6 +22,7 @@ from covrl.agents.checkpoints import load_policy, read_settings
 from covrl.protocol.codec import encode
 from covrl.protocol.keys import rpc_queryable, sim_token
 from covrl.protocol.transport import open_zenoh
+from covrl.rules.scenarios import Scenario, write_scenarios
 
 TRAIN = [sys.executable, "-m", "covrl", "train"]
 RUN_TIMEOUT = 120
@@ -113,6 +114,31 @@ def test_ppo_run_with_a_local_simulator_then_resume(tmp_path):
     assert read_settings(run / "model.zip")["seed"] == 1  # the run's seed, not forgotten by the resume
     assert (run / "checkpoints" / "step_000002048.zip").is_file()
     assert len(list((run / "tb").glob("events.out.tfevents.*"))) == 2  # same run directory, continued
+
+
+def test_a_run_trains_on_the_layouts_of_a_scenario_file_and_keeps_them_when_resumed(tmp_path):
+    # One layout whose start is walled into a corner: its episodes end within a few moves (covered
+    # or collided), where a random 9 x 9 layout's last hundreds of steps.
+    pocket = Scenario(9, 9, start=(0, 0), obstacles=((2, 0), (1, 1), (0, 2)))
+    write_scenarios(tmp_path / "pocket.jsonl", [pocket])
+    run = tmp_path / "pool-run"
+    result = covrl_train(
+        "--algo", "ppo", "--scenarios", str(tmp_path / "pocket.jsonl"), "--steps", "512", "--n-envs", "2",
+        "--set", "n_steps=128", "n_epochs=1", "--save-every", "512", "--seed", "0", "--out", str(run),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "1 layout(s) from --scenarios" in result.stdout
+    settings = read_settings(run / "checkpoints" / "step_000000512.zip")
+    assert settings["env"]["scenarios"] == [pocket.to_dict()]
+    assert 0 < settings["training"]["ep_len_mean"] < 30
+
+    again = covrl_train("--resume", str(run / "checkpoints" / "step_000000512.zip"), "--scenarios", "other.jsonl")
+    assert again.returncode == 2
+    assert_one_line_error(again.stderr, "--scenarios cannot change a resumed run")
+    resumed = covrl_train("--resume", str(run / "checkpoints" / "step_000000512.zip"), "--steps", "1024")
+    assert resumed.returncode == 0, resumed.stderr
+    settings = read_settings(run / "checkpoints" / "step_000001024.zip")
+    assert settings["env"]["scenarios"] == [pocket.to_dict()] and 0 < settings["training"]["ep_len_mean"] < 30
 
 
 def test_a2c_run_interrupted_by_ctrl_c_prints_a_resume_command_that_works(sim_server, tmp_path):
@@ -214,6 +240,9 @@ def test_protocol_version_mismatch_names_both_versions(tmp_path):
         (["--steps", "100"], "--algo is required"),
         (["--resume", "no-such-checkpoint.zip"], "no-such-checkpoint.zip"),
         (["--algo", "a2c", "--compile", "--steps", "100"], "--compile: only PPO's update is compiled"),
+        (["--algo", "ppo", "--scenarios", "no-such-layouts.jsonl"], "--scenarios no-such-layouts.jsonl"),
+        (["--algo", "ppo", "--scenarios", "scenarios/obstacles5-100.jsonl", "--obstacles", "5"], "drop --obstacles"),
+        (["--algo", "ppo", "--scenarios", "README.md"], "--scenarios: README.md"),
     ],
 )
 def test_invalid_arguments_are_one_line_and_exit_2(args, fragment):

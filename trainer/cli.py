@@ -79,6 +79,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--connect", metavar="ENDPOINT", action="append",
                         help="Zenoh endpoint of a running simulator, e.g. tcp/127.0.0.1:7447 (default: start one); "
                         "repeat it to reach several endpoints in one Zenoh session")
+    parser.add_argument("--scenarios", metavar="FILE",
+                        help="train on the layouts (obstacles and start) of this scenario file, dealt in turn and "
+                        "again from the first, instead of random ones; they set the grid size (not with --obstacles, "
+                        "--width, --height)")
     parser.add_argument("--width", type=_grid_size, metavar="W", help="grid width in cells (default 9, the paper's)")
     parser.add_argument("--height", type=_grid_size, metavar="H", help="grid height in cells (default 9)")
     parser.add_argument("--sim", metavar="ID", action="append",
@@ -315,5 +319,6 @@ def main(args: argparse.Namespace) -> int:
             overlap=args.overlap,
             lookahead=args.lookahead,
             compile_update=args.compile,
+            scenarios=args.scenarios,
         ),
     )

@@ -38,6 +38,7 @@ from covrl.protocol.lookahead import offers_lookahead
 from covrl.protocol.transport import open_zenoh
 from covrl.protocol.version import PROTOCOL_VERSION
 from covrl.rules.files import write_atomic
+from covrl.rules.scenarios import read_scenarios
 from covrl.trainer.callbacks import (
     CoverageStatsCallback,
     MilestoneCheckpointCallback,
@@ -110,6 +111,32 @@ def default_steps(obstacles: int | list[int]) -> int:
     :return: the paper's training length: 500k steps without obstacles (Exp 1), 40M with (Exp 2).
     """
     return 500_000 if max(np.atleast_1d(obstacles)) == 0 else 40_000_000
+
+
+def read_training_scenarios(path: str | Path) -> list[dict[str, Any]]:
+    """
+    Read the layouts a run trains on instead of random ones (``--scenarios``).
+
+    :return: the scenario maps, in the file's order (the simulator deals them in turn, then again
+        from the first).
+    :raises UsageError: naming the file and what is wrong with it.
+    """
+    try:
+        return [scenario.to_dict() for scenario in read_scenarios(path)]
+    except OSError as exc:
+        raise UsageError(f"--scenarios {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise UsageError(f"--scenarios: {exc}; write layouts with covrl scenarios") from None
+
+
+def layout_obstacles(env_kwargs: dict[str, Any]) -> int | list[int]:
+    """
+    :return: the obstacles per layout of a run's environments: its ``obstacles`` setting, or the
+        largest obstacle count among its explicit ``scenarios`` (which decides the paper's milestones).
+    """
+    if env_kwargs.get("scenarios"):
+        return max(len(scenario["obstacles"]) for scenario in env_kwargs["scenarios"])
+    return env_kwargs["obstacles"]
 
 
 def default_save_every(steps: int) -> int:
@@ -406,6 +433,7 @@ def run_training(
     overlap: bool = True,
     lookahead: bool | None = None,
     compile_update: bool | None = None,
+    scenarios: str | Path | None = None,
 ) -> TrainResult:
     """
     Train PPO or A2C on the coverage task (the paper's setup by default) and save the results.
@@ -456,6 +484,9 @@ def run_training(
     :param compile_update: PPO's minibatch step compiled by ``torch.compile``
         (:mod:`covrl.trainer.compiled_update`: the same update, faster); False: SB3's ``train()``;
         ``None``: compile when at least 300k steps are left (compiling takes up to a minute).
+    :param scenarios: a scenario file whose layouts (obstacles and start) the run trains on instead of
+        random ones, dealt in turn and again from the first; not with ``obstacles``, ``width`` or
+        ``height`` (the layouts set them). A resumed run keeps its own.
     :return: where things went and the statistics of the last 100 episodes.
     :raises UsageError: invalid or contradictory arguments.
     :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved; with
@@ -475,6 +506,8 @@ def run_training(
         _check_matches(stored, algo=algo, obstacles=obstacles, observation=observation, width=width, height=height)
         if config is not None or overrides:
             raise UsageError("--config/--set cannot change a resumed run: its hyperparameters come from the checkpoint")
+        if scenarios is not None:
+            raise UsageError("--scenarios cannot change a resumed run: it trains on the layouts it started with")
         if out is not None and Path(out).resolve() != run_dir_of(resume).resolve():
             raise UsageError(f"--out: a resumed run stays in its own directory ({run_dir_of(resume)})")
         algo, env_kwargs, hyperparams = stored["algo"], stored["env"], stored["hyperparams"]
@@ -486,14 +519,17 @@ def run_training(
     else:
         if algo is None:
             raise UsageError("--algo is required (ppo, a2c or maskable_ppo), unless you --resume a checkpoint")
-        obstacles = 0 if obstacles is None else obstacles
+        if scenarios is not None and (obstacles is not None or width is not None or height is not None):
+            raise UsageError("--scenarios sets the layouts, obstacles and grid size: drop --obstacles, --width and --height")
+        layouts = read_training_scenarios(scenarios) if scenarios is not None else None
         env_kwargs = env_settings(
-            obstacles=obstacles, seed=seed, observation=observation or "paper", width=width or 9, height=height or 9
-        )
+            obstacles=obstacles or 0, seed=seed, observation=observation or "paper", width=width or 9,
+            height=height or 9, scenarios=layouts,
+        )  # fmt: skip
         check_not_env_settings(overrides)
         hyperparams = resolve_hyperparams(algo, config, overrides)
-        steps = steps or default_steps(obstacles)
-        run_dir = Path(out) if out is not None else default_run_dir(algo, obstacles)
+        steps = steps or default_steps(layout_obstacles(env_kwargs))
+        run_dir = Path(out) if out is not None else default_run_dir(algo, layout_obstacles(env_kwargs))
         if (run_dir / "settings.json").exists():
             raise UsageError(f"--out {run_dir} already holds a run; resume it with --resume or choose another --out")
     sim_ids = [sim_id] if isinstance(sim_id, str) else list(sim_id or [])
@@ -511,7 +547,7 @@ def run_training(
     # Checked before any simulator starts; the callbacks reach the simulators and save() once training runs.
     evaluations = evaluation_callbacks(eval_scenarios, eval_every, save_every, env_kwargs,
                                        lambda: sims.clients[0], lambda: save("best_model", run_dir / "best_model.zip"))  # fmt: skip
-    milestones = paper_milestones(env_kwargs["obstacles"]) if milestones is None else milestones
+    milestones = paper_milestones(layout_obstacles(env_kwargs)) if milestones is None else milestones
     settings: dict[str, Any] = {
         "algo": algo,
         "env": env_kwargs,
@@ -574,7 +610,9 @@ def run_training(
         progress = ProgressCallback(steps, stats, lines=10 if verbose else 0)
         started, steps_at_start = time.time(), model.num_timesteps
         way = " (steps answered from lookaheads)" if sims.lookahead else ""
-        _say(verbose, f"training {algo} on {n_envs} env(s){way}, {env_kwargs['obstacles']} obstacles, "
+        pool = env_kwargs.get("scenarios")
+        layouts = f"{len(pool)} layout(s) from --scenarios" if pool else f"{env_kwargs['obstacles']} obstacles"
+        _say(verbose, f"training {algo} on {n_envs} env(s){way}, {layouts}, "
                       f"from {model.num_timesteps} to {steps} steps; run directory {run_dir}")  # fmt: skip
         reconnects = 0
         while model.num_timesteps < steps:
