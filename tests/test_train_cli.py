@@ -141,6 +141,24 @@ def test_a_run_trains_on_the_layouts_of_a_scenario_file_and_keeps_them_when_resu
     assert settings["env"]["scenarios"] == [pocket.to_dict()] and 0 < settings["training"]["ep_len_mean"] < 30
 
 
+def test_max_steps_caps_the_training_episodes_and_a_resumed_run_keeps_the_cap(tmp_path):
+    run = tmp_path / "capped"
+    result = covrl_train(
+        "--algo", "a2c", "--max-steps", "20", "--steps", "400", "--save-every", "200", "--seed", "0", "--out", str(run),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    settings = read_settings(run / "checkpoints" / "step_000000400.zip")
+    # No policy covers the 81 open cells in 20 moves: every episode is cut at 20.
+    assert settings["env"]["max_steps"] == 20 and settings["training"]["ep_len_mean"] == 20
+
+    again = covrl_train("--resume", str(run / "checkpoints" / "step_000000400.zip"), "--max-steps", "30")
+    assert again.returncode == 2
+    assert_one_line_error(again.stderr, "--max-steps 30 does not match the checkpoint being resumed (20)")
+    resumed = covrl_train("--resume", str(run / "checkpoints" / "step_000000400.zip"), "--steps", "600")
+    assert resumed.returncode == 0, resumed.stderr
+    assert read_settings(run / "model.zip")["training"]["ep_len_mean"] == 20
+
+
 def test_a2c_run_interrupted_by_ctrl_c_prints_a_resume_command_that_works(sim_server, tmp_path):
     endpoint, sim_id = sim_server
     run = tmp_path / "a2c-run"
@@ -243,6 +261,7 @@ def test_protocol_version_mismatch_names_both_versions(tmp_path):
         (["--algo", "ppo", "--scenarios", "no-such-layouts.jsonl"], "--scenarios no-such-layouts.jsonl"),
         (["--algo", "ppo", "--scenarios", "scenarios/obstacles5-100.jsonl", "--obstacles", "5"], "drop --obstacles"),
         (["--algo", "ppo", "--scenarios", "README.md"], "--scenarios: README.md"),
+        (["--algo", "ppo", "--max-steps", "0"], "--max-steps: expected a positive integer"),
     ],
 )
 def test_invalid_arguments_are_one_line_and_exit_2(args, fragment):

@@ -79,6 +79,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--connect", metavar="ENDPOINT", action="append",
                         help="Zenoh endpoint of a running simulator, e.g. tcp/127.0.0.1:7447 (default: start one); "
                         "repeat it to reach several endpoints in one Zenoh session")
+    parser.add_argument("--max-steps", type=_positive_int, metavar="N",
+                        help="episode cap in training (default: the grid's, 500 steps per 81 cells rounded up: "
+                        "the paper's 500 on 9 x 9)")
     parser.add_argument("--scenarios", metavar="FILE",
                         help="train on the layouts (obstacles and start) of this scenario file, dealt in turn and "
                         "again from the first, instead of random ones; they set the grid size (not with --obstacles, "
@@ -320,5 +323,6 @@ def main(args: argparse.Namespace) -> int:
             lookahead=args.lookahead,
             compile_update=args.compile,
             scenarios=args.scenarios,
+            max_steps=args.max_steps,
         ),
     )

@@ -434,6 +434,7 @@ def run_training(
     lookahead: bool | None = None,
     compile_update: bool | None = None,
     scenarios: str | Path | None = None,
+    max_steps: int | None = None,
 ) -> TrainResult:
     """
     Train PPO or A2C on the coverage task (the paper's setup by default) and save the results.
@@ -487,6 +488,8 @@ def run_training(
     :param scenarios: a scenario file whose layouts (obstacles and start) the run trains on instead of
         random ones, dealt in turn and again from the first; not with ``obstacles``, ``width`` or
         ``height`` (the layouts set them). A resumed run keeps its own.
+    :param max_steps: the training episodes' cap (default: the grid's,
+        :func:`~covrl.rules.episode.episode_cap`: 500 on 9 x 9); a resumed run keeps its own.
     :return: where things went and the statistics of the last 100 episodes.
     :raises UsageError: invalid or contradictory arguments.
     :raises TrainingStopped: after Ctrl-C or a lost simulator (a checkpoint was saved; with
@@ -503,7 +506,8 @@ def run_training(
             stored = read_settings(resume)
         except ValueError as exc:
             raise UsageError(f"--resume: {exc}") from None
-        _check_matches(stored, algo=algo, obstacles=obstacles, observation=observation, width=width, height=height)
+        _check_matches(stored, algo=algo, obstacles=obstacles, observation=observation, width=width, height=height,
+                       max_steps=max_steps)  # fmt: skip
         if config is not None or overrides:
             raise UsageError("--config/--set cannot change a resumed run: its hyperparameters come from the checkpoint")
         if scenarios is not None:
@@ -524,7 +528,7 @@ def run_training(
         layouts = read_training_scenarios(scenarios) if scenarios is not None else None
         env_kwargs = env_settings(
             obstacles=obstacles or 0, seed=seed, observation=observation or "paper", width=width or 9,
-            height=height or 9, scenarios=layouts,
+            height=height or 9, scenarios=layouts, max_steps=max_steps,
         )  # fmt: skip
         check_not_env_settings(overrides)
         hyperparams = resolve_hyperparams(algo, config, overrides)
@@ -541,6 +545,8 @@ def run_training(
         raise UsageError(f"--compile: only PPO's update is compiled; {algo} trains with its own update (drop --compile)")
     if steps < 1 or (n_envs is not None and n_envs < 1) or (save_every is not None and save_every < 1):
         raise UsageError("--steps, --n-envs and --save-every must be positive")
+    if max_steps is not None and max_steps < 1:
+        raise UsageError(f"--max-steps {max_steps}: an episode cap must be at least 1 step")
     if reconnect_timeout <= 0:
         raise UsageError("--reconnect-timeout must be positive")
     save_every = save_every or default_save_every(steps)
@@ -780,12 +786,14 @@ def _check_matches(stored: dict[str, Any], **given: Any) -> None:
         "observation": env["observation"],
         "width": env.get("width", 9),
         "height": env.get("height", 9),
+        "max_steps": env.get("max_steps"),
     }
     for key, value in given.items():
         if value is not None and value != actual[key]:
+            flag = "--" + key.replace("_", "-")
             raise UsageError(
-                f"--{key} {value} does not match the checkpoint being resumed ({actual[key]}); "
-                f"leave --{key} out to continue with the checkpoint's settings"
+                f"{flag} {value} does not match the checkpoint being resumed ({actual[key]}); "
+                f"leave {flag} out to continue with the checkpoint's settings"
             )
 
 
