@@ -69,3 +69,12 @@ def test_means_that_no_mix_of_episodes_has_are_reported_as_infeasible():
 def test_bad_arguments_name_the_problem(args, fragment):
     with pytest.raises(ValueError, match=fragment):
         success_bounds(*args)
+
+
+def test_every_shipped_model_trained_on_means_the_paper_reward_allows_and_the_paper_a2c_rows_need_a_shorter_cap():
+    from experiments.paper_indicators import covrl_table, feasible_caps
+
+    rows = covrl_table()[2:]
+    assert len(rows) >= 10 and not [row for row in rows if "impossible" in row]  # covrl's own logs are consistent
+    caps = feasible_caps(-7.31, 149.37, 0)  # Table 3, A2C 500k
+    assert caps and 200 in caps and 500 not in caps

@@ -1,0 +1,92 @@
+"""What the paper's training indicators (Tables 3 and 5) say about its training episodes.
+
+For each row of Tables 3 and 5 (mean reward and mean episode length of the training episodes at a
+saved step count) and for each covrl model trained in the same setting, the success rates that
+these two means allow under the paper's reward with the paper's 500-step cap
+(:func:`covrl.evaluation.indicators.success_bounds`), and the episode caps under which the two
+means can come from the paper's reward at all.
+
+Usage::
+
+    python -m experiments.paper_indicators            # Markdown tables on stdout
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from covrl.agents.checkpoints import read_settings
+from covrl.evaluation.indicators import SuccessBounds, success_bounds
+from covrl.evaluation.paper import TRAINING_ROWS
+
+MODELS = Path(__file__).resolve().parent.parent / "models"
+# Cells a success covers after the start: 80 on the open 9 x 9 grid; with 5 random obstacles 75
+# on 99.8% of the paper's layouts (20,000 drawn; fewer, down to 11, where obstacles wall cells off:
+# one such episode among the 100 of a mean would move a bound by less than 0.3 points).
+TO_COVER = {0: 80, 5: 75}
+
+
+def bounds(mean_return: float, mean_length: float, obstacles: int, max_steps: int = 500) -> SuccessBounds:
+    """:func:`success_bounds` for the paper's 9 x 9 grid with ``obstacles`` random obstacles."""
+    to_cover = TO_COVER[obstacles]
+    shortest = 1 + math.ceil(max(0, to_cover - 8) / 3)  # rules/bounds.py: 8 cells on the first move, 3 after
+    return success_bounds(mean_return, mean_length, to_cover, shortest, max_steps=max_steps, collisions=obstacles > 0)
+
+
+def feasible_caps(mean_return: float, mean_length: float, obstacles: int, caps: range = range(26, 501)) -> list[int]:
+    """The episode caps under which the two means can come from the paper's reward."""
+    return [cap for cap in caps if cap >= mean_length and bounds(mean_return, mean_length, obstacles, cap).feasible]
+
+
+def _range(b: SuccessBounds) -> str:
+    return "none (impossible)" if not b.feasible else f"{100 * b.low:.1f}-{100 * b.high:.1f}%"
+
+
+def _caps(caps: list[int]) -> str:
+    return "none" if not caps else f"{caps[0]}-{caps[-1]}"
+
+
+def paper_table() -> list[str]:
+    """The Markdown table of the paper's rows."""
+    lines = [
+        "| table | row | mean reward / length | training success the means allow (cap 500) | caps that allow the means |",
+        "|---|---|---|---|---|",
+    ]
+    for row in TRAINING_ROWS:
+        mean_return, mean_length = row.numbers
+        b = bounds(mean_return, mean_length, row.obstacles)
+        caps = feasible_caps(mean_return, mean_length, row.obstacles)
+        lines.append(f"| {row.table} | {row.label} | {mean_return:.2f} / {mean_length:.2f} | {_range(b)} | {_caps(caps)} |")
+    return lines
+
+
+def covrl_table(models: Path = MODELS) -> list[str]:
+    """The Markdown table of covrl's 9 x 9 models with the paper's observation (top-level zips and milestones)."""
+    lines = ["| covrl model | mean reward / length | training success the means allow (its cap) |", "|---|---|---|"]
+    paths = sorted(models.glob("*.zip")) + sorted(models.glob("*/checkpoints/milestone_*.zip"))
+    for path in paths:
+        settings = read_settings(path)
+        env, training = settings["env"], settings.get("training") or {}
+        if "ep_rew_mean" not in training or env.get("observation") != "paper" or env.get("width", 9) != 9:
+            continue
+        if env.get("scenarios") or env["obstacles"] not in TO_COVER:
+            continue
+        mean_return, mean_length = training["ep_rew_mean"], training["ep_len_mean"]
+        b = bounds(mean_return, mean_length, env["obstacles"], env.get("max_steps") or 500)
+        lines.append(f"| `{path.relative_to(models)}` | {mean_return:.2f} / {mean_length:.2f} | {_range(b)} |")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print both tables."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", type=Path, default=MODELS, help="folder of covrl models (default: models/)")
+    args = parser.parse_args(argv)
+    print("\n".join(paper_table() + [""] + covrl_table(args.models)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
