@@ -145,6 +145,8 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("n_envs_16", "16 environments (80 samples per update)", n_envs=16),
     Condition("edge_rays", "rays past the grid edge read 1 (a walled grid)", wrapper=EdgeRays, edge_rays=True),
     Condition("window_at_reset", "the start cell's 3x3 window is covered at reset", env={"initial_coverage": "window"}),
+    Condition("cap_200", "training episodes cut at 200 steps instead of 500 (Table 3's means are possible only with a cap of 150-213)",
+              env={"max_steps": 200}),
     Condition("n_envs_16_n_steps_32", "16 environments, n_steps 32", n_envs=16, overrides={"n_steps": 32}),
     Condition("n_envs_4_n_steps_32", "4 environments, n_steps 32", n_envs=4, overrides={"n_steps": 32}),
     Condition("n_envs_8_n_steps_32", "8 environments, n_steps 32", n_envs=8, overrides={"n_steps": 32}),
@@ -262,6 +264,7 @@ def run_one(condition: Condition, seed: int, steps: int, save_dir: Path | None) 
         "value_loss": mean("train/value_loss"),
         "explained_variance": mean("train/explained_variance"),
         "train_ep_len": float(np.mean([e["l"] for e in model.ep_info_buffer])) if model.ep_info_buffer else float("nan"),
+        "train_ep_rew": float(np.mean([e["r"] for e in model.ep_info_buffer])) if model.ep_info_buffer else float("nan"),
         "state_dependence": state_dependence(model),
         "drift": drift.trace,
     }
