@@ -51,14 +51,20 @@ def _caps(caps: list[int]) -> str:
 def paper_table() -> list[str]:
     """The Markdown table of the paper's rows."""
     lines = [
-        "| table | row | mean reward / length | training success the means allow (cap 500) | caps that allow the means |",
-        "|---|---|---|---|---|",
+        "| table | row | mean reward / length | training success the means allow, cap 500 | cap 200 | caps that allow the means |",
+        "|---|---|---|---|---|---|",
     ]
+    every: set[int] | None = None
     for row in TRAINING_ROWS:
         mean_return, mean_length = row.numbers
-        b = bounds(mean_return, mean_length, row.obstacles)
+        at_500, at_200 = (bounds(mean_return, mean_length, row.obstacles, cap) for cap in (500, 200))
         caps = feasible_caps(mean_return, mean_length, row.obstacles)
-        lines.append(f"| {row.table} | {row.label} | {mean_return:.2f} / {mean_length:.2f} | {_range(b)} | {_caps(caps)} |")
+        every = set(caps) if every is None else every & set(caps)
+        lines.append(
+            f"| {row.table} | {row.label} | {mean_return:.2f} / {mean_length:.2f} | {_range(at_500)} | {_range(at_200)} "
+            f"| {_caps(caps)} |"
+        )
+    lines += ["", f"Caps that allow every row: {_caps(sorted(every or ()))}."]
     return lines
 
 
