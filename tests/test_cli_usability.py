@@ -3,6 +3,7 @@ suggestions for mistyped options, numbers written ``1e4``, ``--version``, exit c
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -29,6 +30,7 @@ def test_training_prints_a_few_progress_lines_and_sends_sb3_tables_to_the_log_an
     result = covrl(
         "train", "--algo", "ppo", "--steps", "2e3", "--n-envs", "2", "--set", "n_steps=128", "n_epochs=1",
         "--seed", "0", "--out", str(run), "--eval-scenarios", str(scenarios), "--eval-every", "1000",
+        "--max-steps", "30",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert "rollout/" not in result.stdout and "-----" not in result.stdout  # no SB3 table on the terminal
@@ -38,6 +40,9 @@ def test_training_prints_a_few_progress_lines_and_sends_sb3_tables_to_the_log_an
     assert len(result.stdout.splitlines()) <= 20, result.stdout
     log = (run / "train.log").read_text()
     assert "| rollout/" in log and "| eval/" in log and "mean_steps" in log  # SB3's nested table
+    # Training episodes end at 30 steps; the evaluation plays to the grid's 500, as covrl eval does.
+    assert max(float(v) for v in re.findall(r"ep_len_mean\s*\|\s*([\d.]+)", log)) <= 30
+    assert max(float(v) for v in re.findall(r"mean_steps\s*\|\s*([\d.]+)", log)) > 30
     assert (run / "best_model.zip").is_file()
     assert list((run / "tb").glob("events.out.tfevents.*"))
 

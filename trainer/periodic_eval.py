@@ -52,7 +52,8 @@ def scenario_evaluator(
     :param scenarios: the layouts (see :func:`read_eval_scenarios`).
     :param client_of: returns the :class:`~covrl.protocol.client.SimClient` to open the evaluation
         session on (called at each evaluation: after a reconnect it is a new one).
-    :param env_settings: the training environment's settings (observation, reward, coverage rule, cap).
+    :param env_settings: the training environment's settings (observation, reward, coverage rule); the
+        episodes run to the grid's cap, as in ``covrl eval``, whatever the training cap.
     :param seed: seed of the sampled moves; torch's global generator is restored afterwards, so
         training goes on as if no evaluation had happened.
     """
@@ -62,7 +63,8 @@ def scenario_evaluator(
         training_rng = torch.get_rng_state()
         try:
             client = client_of()  # the training simulator: the session fits the policy it trains
-            result = evaluate(lambda settings: client.create(**settings), agent, scenarios, EVAL_ENVS, int(env_settings["max_steps"]))
+            # The grid's cap, as covrl eval plays (a run may train with shorter episodes: --max-steps).
+            result = evaluate(lambda settings: client.create(**settings), agent, scenarios, EVAL_ENVS)
         finally:
             torch.set_rng_state(training_rng)
         return summarize("eval", [episode_metrics(e, scenarios[e.scenario]) for e in result.episodes])
