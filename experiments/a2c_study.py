@@ -145,7 +145,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("n_envs_16", "16 environments (80 samples per update)", n_envs=16),
     Condition("edge_rays", "rays past the grid edge read 1 (a walled grid)", wrapper=EdgeRays, edge_rays=True),
     Condition("window_at_reset", "the start cell's 3x3 window is covered at reset", env={"initial_coverage": "window"}),
-    Condition("cap_200", "training episodes cut at 200 steps instead of 500 (Table 3 is possible only with a cap of 150-213)",
+    Condition("cap_200", "training episodes cut at 200 steps instead of 500 (Table 3 is possible only with a cap of 160-213)",
               env={"max_steps": 200}),
     Condition("cap_150", "training episodes cut at 150 steps instead of 500", env={"max_steps": 150}),
     Condition("cap_250", "training episodes cut at 250 steps instead of 500", env={"max_steps": 250}),
