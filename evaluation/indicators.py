@@ -71,7 +71,7 @@ def success_bounds(
         as the paper's are; it also covers the float32 sums of the rewards).
     :param resolution: success rates tried, evenly spaced over 0..1 (the bounds are exact to 1 / resolution).
     :return: the lowest and highest matching success rates, or both ``None``.
-    :raises ValueError: on a negative or non-finite mean, or bounds that describe no episode.
+    :raises ValueError: on a non-finite mean, a mean length not above 0, or settings that describe no episode.
     """
     if rounding < 0:
         raise ValueError(f"rounding must be at least 0; got {rounding}")
@@ -95,15 +95,15 @@ def success_bounds(
     # 1 - s - c, truncations) for which some mix meets both means. Each mean must lie between the
     # least and the most that the kinds of episode give, both linear in c: (a + b c).
     c_low, c_high = np.zeros_like(s), (rest if collisions else np.zeros_like(s))
-    slack = (rounding - per_step * rounding, rounding)  # of R + 0.09 L, and of L
-    for (target, least, most), tol in zip((
+    constraints = (  # (mean, how far it may be off, least, most)
         # R + 0.09 L: successes success_k, truncations 0 .. gain_k, collisions crash_k .. crash_k + gain_k.
-        (k, (s * success_k[0], crash_k), (s * success_k[1] + rest * gain_k, crash_k)),
+        (k, rounding - per_step * rounding, (s * success_k[0], crash_k), (s * success_k[1] + rest * gain_k, crash_k)),
         # L: successes shortest_success .. max_steps, truncations max_steps, collisions 1 .. max_steps - 1.
-        (mean_length, (s * shortest_success + rest * max_steps, 1.0 - max_steps), (np.full_like(s, max_steps), -1.0)),
-    ), slack):
-        c_low, c_high = _at_least(c_low, c_high, *least, target + tol)  # least <= target
-        c_low, c_high = _at_least(c_low, c_high, -most[0], -most[1], -(target - tol))  # most >= target
+        (mean_length, rounding, (s * shortest_success + rest * max_steps, 1.0 - max_steps), (np.full_like(s, max_steps), -1.0)),
+    )
+    for target, tol, (least_a, least_b), (most_a, most_b) in constraints:
+        c_low, c_high = _at_least(c_low, c_high, least_a, least_b, target + tol)  # least <= target
+        c_low, c_high = _at_least(c_low, c_high, -most_a, -most_b, -(target - tol))  # most >= target
     ok = c_low <= c_high + 1e-12
     if not ok.any():
         return SuccessBounds(None, None)
