@@ -150,6 +150,7 @@ CONDITIONS: dict[str, Condition] = {c.name: c for c in [
     Condition("cap_150", "training episodes cut at 150 steps instead of 500", env={"max_steps": 150}),
     Condition("cap_250", "training episodes cut at 250 steps instead of 500", env={"max_steps": 250}),
     Condition("n_envs_16_cap_200", "16 environments, training episodes cut at 200 steps", n_envs=16, env={"max_steps": 200}),
+    Condition("n_envs_4_cap_200", "4 environments, training episodes cut at 200 steps", n_envs=4, env={"max_steps": 200}),
     Condition("cap_300", "training episodes cut at 300 steps instead of 500", env={"max_steps": 300}),
     Condition("cap_400", "training episodes cut at 400 steps instead of 500", env={"max_steps": 400}),
     Condition("n_envs_16_n_steps_32", "16 environments, n_steps 32", n_envs=16, overrides={"n_steps": 32}),
