@@ -132,6 +132,12 @@ def test_a_run_trains_on_the_layouts_of_a_scenario_file_and_keeps_them_when_resu
     assert settings["env"]["scenarios"] == [pocket.to_dict()]
     assert 0 < settings["training"]["ep_len_mean"] < 30
 
+    mixed = tmp_path / "mixed.jsonl"
+    write_scenarios(mixed, [pocket, Scenario(16, 16, start=(0, 0), obstacles=())])
+    refused = covrl_train("--algo", "ppo", "--scenarios", str(mixed), "--out", str(tmp_path / "never"))
+    assert refused.returncode == 2 and not (tmp_path / "never").exists()
+    assert_one_line_error(refused.stderr, "layout 2 is 16x16, the first 9x9")
+
     again = covrl_train("--resume", str(run / "checkpoints" / "step_000000512.zip"), "--scenarios", "other.jsonl")
     assert again.returncode == 2
     assert_one_line_error(again.stderr, "--scenarios cannot change a resumed run")

@@ -119,14 +119,23 @@ def read_training_scenarios(path: str | Path) -> list[dict[str, Any]]:
 
     :return: the scenario maps, in the file's order (the simulator deals them in turn, then again
         from the first).
-    :raises UsageError: naming the file and what is wrong with it.
+    :raises UsageError: naming the file and what is wrong with it (unreadable, no layout, a bad
+        line, layouts of several grid sizes).
     """
     try:
-        return [scenario.to_dict() for scenario in read_scenarios(path)]
+        scenarios = read_scenarios(path)
     except OSError as exc:
         raise UsageError(f"--scenarios {path}: {exc.strerror or exc}") from None
     except ValueError as exc:
         raise UsageError(f"--scenarios: {exc}; write layouts with covrl scenarios") from None
+    first = scenarios[0]
+    for number, scenario in enumerate(scenarios[1:], start=2):
+        if (scenario.width, scenario.height) != (first.width, first.height):
+            raise UsageError(
+                f"--scenarios {path}: layout {number} is {scenario.width}x{scenario.height}, the first "
+                f"{first.width}x{first.height}; a run trains on one grid size"
+            )
+    return [scenario.to_dict() for scenario in scenarios]
 
 
 def layout_obstacles(env_kwargs: dict[str, Any]) -> int | list[int]:
