@@ -153,6 +153,7 @@ def test_max_steps_caps_the_training_episodes_and_a_resumed_run_keeps_the_cap(tm
         "--algo", "a2c", "--max-steps", "20", "--steps", "400", "--save-every", "200", "--seed", "0", "--out", str(run),
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
+    assert "0 obstacles, episodes cut at 20 steps" in result.stdout
     settings = read_settings(run / "checkpoints" / "step_000000400.zip")
     # No policy covers the 81 open cells in 20 moves: every episode is cut at 20.
     assert settings["env"]["max_steps"] == 20 and settings["training"]["ep_len_mean"] == 20

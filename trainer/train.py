@@ -37,6 +37,7 @@ from covrl.protocol.local import LocalSimulator, SimulatorStartError
 from covrl.protocol.lookahead import offers_lookahead
 from covrl.protocol.transport import open_zenoh
 from covrl.protocol.version import PROTOCOL_VERSION
+from covrl.rules.episode import episode_cap
 from covrl.rules.files import write_atomic
 from covrl.rules.scenarios import read_scenarios
 from covrl.trainer.callbacks import (
@@ -627,6 +628,8 @@ def run_training(
         way = " (steps answered from lookaheads)" if sims.lookahead else ""
         pool = env_kwargs.get("scenarios")
         layouts = f"{len(pool)} layout(s) from --scenarios" if pool else f"{env_kwargs['obstacles']} obstacles"
+        if env_kwargs["max_steps"] != episode_cap(env_kwargs["width"], env_kwargs["height"]):
+            layouts += f", episodes cut at {env_kwargs['max_steps']} steps"
         _say(verbose, f"training {algo} on {n_envs} env(s){way}, {layouts}, "
                       f"from {model.num_timesteps} to {steps} steps; run directory {run_dir}")  # fmt: skip
         reconnects = 0
