@@ -2,9 +2,9 @@
 
 For each row of Tables 3 and 5 (mean reward and mean episode length of the training episodes at a
 saved step count) and for each covrl model trained in the same setting, the success rates that
-these two means allow under the paper's reward with the paper's 500-step cap
-(:func:`covrl.evaluation.indicators.success_bounds`), and the episode caps under which the two
-means can come from the paper's reward at all.
+these two means allow under the paper's reward with the paper's 500-step cap (and, for the
+paper's rows, with 200: :func:`covrl.evaluation.indicators.success_bounds`), and the episode caps
+under which the two means can come from the paper's reward at all.
 
 Usage::
 
