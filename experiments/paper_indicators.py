@@ -14,12 +14,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 from covrl.agents.checkpoints import read_settings
 from covrl.evaluation.indicators import SuccessBounds, success_bounds
 from covrl.evaluation.paper import TRAINING_ROWS
+from covrl.rules.bounds import fewest_moves
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
 # Cells a success covers after the start: 80 on the open 9 x 9 grid; with 5 random obstacles 75
@@ -31,8 +31,8 @@ TO_COVER = {0: 80, 5: 75}
 def bounds(mean_return: float, mean_length: float, obstacles: int, max_steps: int = 500) -> SuccessBounds:
     """:func:`success_bounds` for the paper's 9 x 9 grid with ``obstacles`` random obstacles."""
     to_cover = TO_COVER[obstacles]
-    shortest = 1 + math.ceil(max(0, to_cover - 8) / 3)  # rules/bounds.py: 8 cells on the first move, 3 after
-    return success_bounds(mean_return, mean_length, to_cover, shortest, max_steps=max_steps, collisions=obstacles > 0)
+    return success_bounds(mean_return, mean_length, to_cover, fewest_moves(to_cover), max_steps=max_steps,
+                          collisions=obstacles > 0)  # fmt: skip
 
 
 def feasible_caps(mean_return: float, mean_length: float, obstacles: int, caps: range = range(26, 501)) -> list[int]:

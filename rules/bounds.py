@@ -47,6 +47,15 @@ def lower_bound(scenario: Scenario, initial_coverage: str = "start") -> int:
         if 0 <= x + dx < scenario.width and 0 <= y + dy < scenario.height and not obstacles[y + dy, x + dx]
     ]
     first = max(int((coverable & ~covered)[_window(*cell)].sum()) for cell in landings)
+    return fewest_moves(remaining, first)
+
+
+def fewest_moves(remaining: int, first: int = 8) -> int:
+    """The bound of the module docstring from its two numbers: ``1 + ceil(max(0, remaining - first) / 3)``.
+
+    :param remaining: coverable cells not covered at the start.
+    :param first: the most the first step can uncover (8 with the paper's rule, whatever the layout).
+    """
     return 1 + math.ceil(max(0, remaining - first) / 3)
 
 
