@@ -26,7 +26,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from covrl.rules.bounds import fewest_moves
 from covrl.rules.reward import COLLISION_PENALTY, COMPLETION_BONUS, COVER_REWARD, SAFE_MOVE_REWARD, STEP_PENALTY
+
+#: Cells a success covers after the start on the paper's 9 x 9 grid, by obstacle count: 80 on the
+#: open grid; with 5 random obstacles 75 on 99.8% of the paper's layouts (20,000 drawn; fewer, down
+#: to 11, where obstacles wall cells off: one such episode among the 100 of a mean would move a
+#: bound by less than 0.3 points).
+PAPER_TO_COVER = {0: 80, 5: 75}
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,12 @@ class SuccessBounds:
     def feasible(self) -> bool:
         """Whether some mix of episodes has both means."""
         return self.low is not None
+
+    def describe(self) -> str:
+        """The range in percent, ``"62.0-95.5%"``, or ``"none (impossible)"``."""
+        if self.low is None or self.high is None:
+            return "none (impossible)"
+        return f"{100 * self.low:.1f}-{100 * self.high:.1f}%"
 
 
 def success_bounds(
@@ -116,3 +129,15 @@ def _at_least(
     """Narrow ``[c_low, c_high]`` to the ``c`` with ``a + b c <= target`` (``b`` not 0)."""
     bound = (target - a) / b
     return (c_low, np.minimum(c_high, bound)) if b > 0 else (np.maximum(c_low, bound), c_high)
+
+
+def paper_success_bounds(mean_return: float, mean_length: float, obstacles: int, max_steps: int = 500) -> SuccessBounds:
+    """:func:`success_bounds` on the paper's 9 x 9 grid with ``obstacles`` random obstacles (0 or 5).
+
+    :raises ValueError: for an obstacle count other than those of :data:`PAPER_TO_COVER`.
+    """
+    if obstacles not in PAPER_TO_COVER:
+        raise ValueError(f"the paper's grid has {sorted(PAPER_TO_COVER)} obstacles in training; got {obstacles}")
+    to_cover = PAPER_TO_COVER[obstacles]
+    return success_bounds(mean_return, mean_length, to_cover, fewest_moves(to_cover), max_steps=max_steps,
+                          collisions=obstacles > 0)  # fmt: skip

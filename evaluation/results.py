@@ -4,7 +4,8 @@ For each of the repository's scenario sets (the paper's three evaluations) it ev
 model under ``models/`` (sampling actions, and taking the most likely one), the random agent and
 the classical ``rollout`` planner through a local simulator process. RESULTS.md then gives the
 paper's Tables 3 to 7 row by row, each beside covrl's model of the same algorithm, setting and
-step count, with the training time it took here and the training curves beside Tables 3 and 5;
+step count, with the training time it took here, and beside Tables 3 and 5 the training curves
+and the training success rates that each row's mean reward and length allow (:mod:`covrl.evaluation.indicators`);
 then the full table of every model and planner per set, with a GIF of a typical episode; then
 the size-free models beside the classical planners on the larger grids and floors of ``scenarios/``.
 """
@@ -20,6 +21,7 @@ from pathlib import Path
 
 from covrl.agents.batch import make_agent
 from covrl.evaluation.evaluate_cmd import load_model_agent, run_agents
+from covrl.evaluation.indicators import PAPER_TO_COVER, paper_success_bounds
 from covrl.evaluation.metrics import Summary, episode_metrics, summarize
 from covrl.evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
 from covrl.evaluation.report import format_markdown
@@ -37,6 +39,8 @@ class ModelInfo:
     algo: str
     obstacles: object
     observation: str
+    width: int
+    max_steps: int | None
     steps: int
     training: dict | None
     train_seconds: float | None
@@ -54,6 +58,8 @@ class ModelInfo:
             algo=str(settings.get("algo")),
             obstacles=env.get("obstacles"),
             observation=str(env.get("observation", "paper")),
+            width=int(env.get("width", 9)),
+            max_steps=env.get("max_steps"),
             steps=int(settings.get("num_timesteps", 0)),
             training=settings.get("training"),
             train_seconds=settings.get("train_seconds"),
@@ -285,27 +291,46 @@ def _steps(steps: int) -> str:
 
 def _training_table(table: int, models: list[ModelInfo], out: Path) -> str:
     lines = [f"### {TRAINING_TITLES[table]}", "",
-             "Mean reward and mean episode length of the last 100 training episodes when the model was saved.", "",
-             "| row | paper: mean reward / length | covrl: mean reward / length | covrl model | trained in |",
-             "|---|---|---|---|---|"]  # fmt: skip
+             "Mean reward and mean episode length of the last 100 training episodes when the model was saved,",
+             "and the training success rates these two means allow under the paper's reward",
+             "(`evaluation/indicators.py`; the paper's episodes cut at 500 steps, covrl's at their own cap).", "",
+             "| row | paper: mean reward / length | success they allow | covrl: mean reward / length "
+             "| success they allow | covrl model | trained in |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
     curves = []
     for row, model in _matched(TRAINING_ROWS, table, models):
-        paper = f"{row.numbers[0]:.2f} / {row.numbers[1]:.2f}" if row is not None else "-"
+        paper, paper_allow = "-", "-"
+        if row is not None:
+            paper = f"{row.numbers[0]:.2f} / {row.numbers[1]:.2f}"
+            paper_allow = paper_success_bounds(row.numbers[0], row.numbers[1], row.obstacles).describe()
+        ours_allow = "-"
         if model is None:
             ours, name = _absent(row, models), "-"
         else:
             name = f"`{model.name}`"
             ours = ("not recorded" if not model.training
                     else f"{model.training['ep_rew_mean']:.2f} / {model.training['ep_len_mean']:.2f}")  # fmt: skip
+            ours_allow = _allowed(model)
             curve = model.path.with_suffix(".curves.png")
             if curve.exists():
                 curves.append(f"![{model.name}]({_link(curve, out)})")
-        lines.append(f"| {_model_label(row, model)} | {paper} | {ours} | {name} | {_trained_in(model)} |")
+        lines.append(f"| {_model_label(row, model)} | {paper} | {paper_allow} | {ours} | {ours_allow} | {name} "
+                     f"| {_trained_in(model)} |")  # fmt: skip
     lines.append("")
     if curves:
         lines += ["Training curves (mean reward and mean episode length against steps, as in the paper's figures):", ""]
         lines += [*curves, ""]
     return "\n".join(lines)
+
+
+def _allowed(model: ModelInfo) -> str:
+    """The training success rates a model's own indicators allow (under its episode cap), or ``-``
+    when it did not record them or was not trained on the paper's grid and obstacle counts."""
+    if not model.training or model.width != 9 or not isinstance(model.obstacles, int) or model.obstacles not in PAPER_TO_COVER:
+        return "-"
+    bounds = paper_success_bounds(model.training["ep_rew_mean"], model.training["ep_len_mean"], model.obstacles,
+                                  model.max_steps or episode_cap(9, 9))  # fmt: skip
+    return bounds.describe()
 
 
 def _evaluation_table(table: int, models: list[ModelInfo], by_agent: dict[str, Summary]) -> str:

@@ -17,31 +17,15 @@ import argparse
 from pathlib import Path
 
 from covrl.agents.checkpoints import read_settings
-from covrl.evaluation.indicators import SuccessBounds, success_bounds
+from covrl.evaluation.indicators import PAPER_TO_COVER, paper_success_bounds
 from covrl.evaluation.paper import TRAINING_ROWS
-from covrl.rules.bounds import fewest_moves
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
-# Cells a success covers after the start: 80 on the open 9 x 9 grid; with 5 random obstacles 75
-# on 99.8% of the paper's layouts (20,000 drawn; fewer, down to 11, where obstacles wall cells off:
-# one such episode among the 100 of a mean would move a bound by less than 0.3 points).
-TO_COVER = {0: 80, 5: 75}
-
-
-def bounds(mean_return: float, mean_length: float, obstacles: int, max_steps: int = 500) -> SuccessBounds:
-    """:func:`success_bounds` for the paper's 9 x 9 grid with ``obstacles`` random obstacles."""
-    to_cover = TO_COVER[obstacles]
-    return success_bounds(mean_return, mean_length, to_cover, fewest_moves(to_cover), max_steps=max_steps,
-                          collisions=obstacles > 0)  # fmt: skip
 
 
 def feasible_caps(mean_return: float, mean_length: float, obstacles: int, caps: range = range(26, 501)) -> list[int]:
     """The episode caps under which the two means can come from the paper's reward."""
-    return [cap for cap in caps if cap >= mean_length and bounds(mean_return, mean_length, obstacles, cap).feasible]
-
-
-def _range(b: SuccessBounds) -> str:
-    return "none (impossible)" if not b.feasible else f"{100 * b.low:.1f}-{100 * b.high:.1f}%"
+    return [cap for cap in caps if cap >= mean_length and paper_success_bounds(mean_return, mean_length, obstacles, cap).feasible]
 
 
 def _caps(caps: list[int]) -> str:
@@ -57,11 +41,11 @@ def paper_table() -> list[str]:
     every: set[int] | None = None
     for row in TRAINING_ROWS:
         mean_return, mean_length = row.numbers
-        at_500, at_200 = (bounds(mean_return, mean_length, row.obstacles, cap) for cap in (500, 200))
+        at_500, at_200 = (paper_success_bounds(mean_return, mean_length, row.obstacles, cap) for cap in (500, 200))
         caps = feasible_caps(mean_return, mean_length, row.obstacles)
         every = set(caps) if every is None else every & set(caps)
         lines.append(
-            f"| {row.table} | {row.label} | {mean_return:.2f} / {mean_length:.2f} | {_range(at_500)} | {_range(at_200)} "
+            f"| {row.table} | {row.label} | {mean_return:.2f} / {mean_length:.2f} | {at_500.describe()} | {at_200.describe()} "
             f"| {_caps(caps)} |"
         )
     lines += ["", f"Caps that allow every row: {_caps(sorted(every or ()))}."]
@@ -77,11 +61,11 @@ def covrl_table(models: Path = MODELS) -> list[str]:
         env, training = settings["env"], settings.get("training") or {}
         if "ep_rew_mean" not in training or env.get("observation") != "paper" or env.get("width", 9) != 9:
             continue
-        if env.get("scenarios") or env["obstacles"] not in TO_COVER:
+        if env.get("scenarios") or env["obstacles"] not in PAPER_TO_COVER:
             continue
         mean_return, mean_length = training["ep_rew_mean"], training["ep_len_mean"]
-        b = bounds(mean_return, mean_length, env["obstacles"], env.get("max_steps") or 500)
-        lines.append(f"| `{path.relative_to(models)}` | {mean_return:.2f} / {mean_length:.2f} | {_range(b)} |")
+        b = paper_success_bounds(mean_return, mean_length, env["obstacles"], env.get("max_steps") or 500)
+        lines.append(f"| `{path.relative_to(models)}` | {mean_return:.2f} / {mean_length:.2f} | {b.describe()} |")
     return lines
 
 

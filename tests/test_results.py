@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -52,6 +53,13 @@ def test_results_tables_for_every_set(tmp_path):
     # Table 1's own A2C is not in this folder: its row points at the variant of the same step count.
     assert "not trained with the paper's hyperparameters; a variant: `a2c-nsteps32-500k`" in rows["A2C 500k"]
     assert "not trained yet" in rows["A2C 300k"]  # no variant at 300k
+    # Beside each training row, the success rates its two means allow: none for the paper's A2C
+    # 500k under its 500-step cap, a range for covrl's PPO 500k from its own log.
+    table3 = text[text.index(f"### {TRAINING_TITLES[3]}"):]
+    table3 = table3[: table3.index("\n### ")]
+    training = {line.split(" | ")[0].lstrip("| "): line.split(" | ") for line in table3.splitlines() if line.startswith("| ")}
+    assert training["A2C 500k"][1:3] == ["-7.31 / 149.37", "none (impossible)"]
+    assert re.fullmatch(r"\d+\.\d-\d+\.\d%", training["PPO 500k"][4]), training["PPO 500k"]
 
 
 def _beyond_checks(text: str, beyond: str) -> None:
