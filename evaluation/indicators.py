@@ -141,3 +141,20 @@ def paper_success_bounds(mean_return: float, mean_length: float, obstacles: int,
     to_cover = PAPER_TO_COVER[obstacles]
     return success_bounds(mean_return, mean_length, to_cover, fewest_moves(to_cover), max_steps=max_steps,
                           collisions=obstacles > 0)  # fmt: skip
+
+
+def checkpoint_success_bounds(settings: dict) -> SuccessBounds | None:
+    """:func:`paper_success_bounds` of a checkpoint's own training indicators, under its own episode cap.
+
+    ``settings`` is what :func:`covrl.agents.checkpoints.read_settings` returns. ``None`` when the
+    bounds do not apply: the checkpoint recorded no training means, or it was not trained on the
+    paper's 9 x 9 grid with random obstacles in a count of :data:`PAPER_TO_COVER` (a scenario set,
+    another size or another obstacle count).
+    """
+    env, training = settings.get("env") or {}, settings.get("training") or {}
+    obstacles = env.get("obstacles")
+    if "ep_rew_mean" not in training or env.get("width", 9) != 9 or env.get("height", 9) != 9 or env.get("scenarios"):
+        return None
+    if not isinstance(obstacles, int) or obstacles not in PAPER_TO_COVER:
+        return None
+    return paper_success_bounds(training["ep_rew_mean"], training["ep_len_mean"], obstacles, env.get("max_steps") or 500)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from covrl.agents.batch import make_agent
 from covrl.evaluation.evaluate_cmd import load_model_agent, run_agents
-from covrl.evaluation.indicators import PAPER_TO_COVER, paper_success_bounds
+from covrl.evaluation.indicators import SuccessBounds, checkpoint_success_bounds, paper_success_bounds
 from covrl.evaluation.metrics import Summary, episode_metrics, summarize
 from covrl.evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
 from covrl.evaluation.report import format_markdown
@@ -44,6 +44,7 @@ class ModelInfo:
     steps: int
     training: dict | None
     train_seconds: float | None
+    training_bounds: SuccessBounds | None
 
     @classmethod
     def read(cls, path: Path) -> "ModelInfo":
@@ -63,6 +64,7 @@ class ModelInfo:
             steps=int(settings.get("num_timesteps", 0)),
             training=settings.get("training"),
             train_seconds=settings.get("train_seconds"),
+            training_bounds=checkpoint_success_bounds(settings),
         )
 
 
@@ -310,7 +312,7 @@ def _training_table(table: int, models: list[ModelInfo], out: Path) -> str:
             name = f"`{model.name}`"
             ours = ("not recorded" if not model.training
                     else f"{model.training['ep_rew_mean']:.2f} / {model.training['ep_len_mean']:.2f}")  # fmt: skip
-            ours_allow = _allowed(model)
+            ours_allow = model.training_bounds.describe() if model.training_bounds else "-"
             curve = model.path.with_suffix(".curves.png")
             if curve.exists():
                 curves.append(f"![{model.name}]({_link(curve, out)})")
@@ -321,16 +323,6 @@ def _training_table(table: int, models: list[ModelInfo], out: Path) -> str:
         lines += ["Training curves (mean reward and mean episode length against steps, as in the paper's figures):", ""]
         lines += [*curves, ""]
     return "\n".join(lines)
-
-
-def _allowed(model: ModelInfo) -> str:
-    """The training success rates a model's own indicators allow (under its episode cap), or ``-``
-    when it did not record them or was not trained on the paper's grid and obstacle counts."""
-    if not model.training or model.width != 9 or not isinstance(model.obstacles, int) or model.obstacles not in PAPER_TO_COVER:
-        return "-"
-    bounds = paper_success_bounds(model.training["ep_rew_mean"], model.training["ep_len_mean"], model.obstacles,
-                                  model.max_steps or episode_cap(9, 9))  # fmt: skip
-    return bounds.describe()
 
 
 def _evaluation_table(table: int, models: list[ModelInfo], by_agent: dict[str, Summary]) -> str:

@@ -17,7 +17,7 @@ import argparse
 from pathlib import Path
 
 from covrl.agents.checkpoints import read_settings
-from covrl.evaluation.indicators import PAPER_TO_COVER, paper_success_bounds
+from covrl.evaluation.indicators import checkpoint_success_bounds, paper_success_bounds
 from covrl.evaluation.paper import TRAINING_ROWS
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
@@ -58,14 +58,11 @@ def covrl_table(models: Path = MODELS) -> list[str]:
     paths = sorted(models.glob("*.zip")) + sorted(models.glob("*/checkpoints/milestone_*.zip"))
     for path in paths:
         settings = read_settings(path)
-        env, training = settings["env"], settings.get("training") or {}
-        if "ep_rew_mean" not in training or env.get("observation") != "paper" or env.get("width", 9) != 9:
-            continue
-        if env.get("scenarios") or env["obstacles"] not in PAPER_TO_COVER:
+        bounds, training = checkpoint_success_bounds(settings), settings.get("training") or {}
+        if bounds is None or settings["env"].get("observation") != "paper":
             continue
         mean_return, mean_length = training["ep_rew_mean"], training["ep_len_mean"]
-        b = paper_success_bounds(mean_return, mean_length, env["obstacles"], env.get("max_steps") or 500)
-        lines.append(f"| `{path.relative_to(models)}` | {mean_return:.2f} / {mean_length:.2f} | {b.describe()} |")
+        lines.append(f"| `{path.relative_to(models)}` | {mean_return:.2f} / {mean_length:.2f} | {bounds.describe()} |")
     return lines
 
 

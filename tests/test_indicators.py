@@ -78,3 +78,16 @@ def test_every_shipped_model_trained_on_means_the_paper_reward_allows_and_the_pa
     assert len(rows) >= 10 and not [row for row in rows if "impossible" in row]  # covrl's own logs are consistent
     caps = feasible_caps(-7.31, 149.37, 0)  # Table 3, A2C 500k
     assert caps and 200 in caps and 500 not in caps
+
+
+def test_checkpoint_bounds_apply_only_to_the_paper_grid_with_random_obstacles():
+    from covrl.evaluation.indicators import checkpoint_success_bounds, paper_success_bounds
+
+    training = {"ep_rew_mean": 4.0, "ep_len_mean": 140.0}
+    paper = {"env": {"width": 9, "height": 9, "obstacles": 5, "max_steps": 200}, "training": training}
+    assert checkpoint_success_bounds(paper) == paper_success_bounds(4.0, 140.0, 5, 200)  # its own cap, not 500
+    assert checkpoint_success_bounds({**paper, "env": {"obstacles": 0}}) == paper_success_bounds(4.0, 140.0, 0, 500)
+    for env in ({"width": 16, "height": 16, "obstacles": 5}, {"obstacles": 7}, {"obstacles": [0.06]},
+                {"obstacles": 5, "scenarios": "pool.jsonl"}):  # fmt: skip
+        assert checkpoint_success_bounds({"env": env, "training": training}) is None, env
+    assert checkpoint_success_bounds({"env": {"obstacles": 5}, "training": None}) is None
