@@ -18,9 +18,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
-from covrl.agents.batch import make_agent
+from covrl.agents.batch import Agent, make_agent
+from covrl.evaluation.cache import EvaluationCache, file_digest
 from covrl.evaluation.evaluate_cmd import load_model_agent, run_agents
+from covrl.evaluation.runner import Evaluation
 from covrl.evaluation.indicators import SuccessBounds, checkpoint_success_bounds, paper_success_bounds
 from covrl.evaluation.metrics import Summary, episode_metrics, summarize
 from covrl.evaluation.paper import EVALUATION_ROWS, TABLE_SETS, TRAINING_ROWS, TRAINING_TITLES, PaperRow, row_model
@@ -68,6 +71,9 @@ class ModelInfo:
         )
 
 
+#: Where ``covrl results`` keeps its finished evaluations unless told otherwise (git ignores it).
+DEFAULT_CACHE = ".cache/results"
+
 #: The scenario sets beyond the paper's 9 x 9 grid (``scenarios/README.md``), by file: the size-free
 #: models, the random agent and the classical planners are evaluated on those in the folder.
 BEYOND_SETS: dict[str, str] = {
@@ -86,7 +92,8 @@ PAPER_BASELINES = ("random", "rollout")
 BEYOND_BASELINES = ("random", "frontier", "rollout")
 
 
-def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Path, num_envs: int = 64) -> Path:
+def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Path, num_envs: int = 64,
+                  cache: EvaluationCache | None = None) -> Path:
     """Evaluate everything and write ``out`` (Markdown) and the episode GIFs under ``figures``.
 
     The document has three parts: the paper's Tables 3 to 7, each row beside covrl's model of the
@@ -95,6 +102,8 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
     on the :data:`BEYOND_SETS` present in ``scenarios_dir``, the size-free models beside the
     classical planners.
 
+    :param cache: evaluations already made with the same agents, scenario files and code are
+        taken from it, and the others are added to it (:mod:`covrl.evaluation.cache`); None: evaluate all.
     :return: the path written.
     """
     from covrl.agents.memory import SIZE_FREE_OBSERVATIONS
@@ -107,7 +116,7 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
     full_sections = []
     for table, (file, title) in TABLE_SETS.items():
         section, summaries[file] = _set_section(file, title.split(": ", 1)[1], PAPER_BASELINES, models,
-                                                scenarios_dir, out, figures, num_envs)  # fmt: skip
+                                                scenarios_dir, out, figures, num_envs, cache)  # fmt: skip
         full_sections.append(section)
     size_free = [m for m in models if m.observation in SIZE_FREE_OBSERVATIONS]
     beyond: dict[str, dict[str, Summary]] = {}
@@ -115,7 +124,7 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
     for file, title in BEYOND_SETS.items():
         if (scenarios_dir / file).is_file():
             section, beyond[file] = _set_section(file, title, BEYOND_BASELINES, size_free, scenarios_dir, out, figures,
-                                                 num_envs, strip=True)  # fmt: skip
+                                                 num_envs, cache, strip=True)  # fmt: skip
             beyond_sections.append(section)
 
     header = [
@@ -125,7 +134,7 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
         "trained) and the scenario sets in `scenarios/`; every evaluation row is one episode per layout",
         "through a simulator process, episode cap 500 on the paper's 9 x 9 grid (beyond it the grid's cap,",
         "`rules/episode.py`), sampled actions unless a row says otherwise",
-        f"(`covrl eval --seed 0`). Evaluation took {time.time() - started:.0f} s. Columns: see the README's",
+        f"(`covrl eval --seed 0`). Evaluation took {time.time() - started:.0f} s{_cached(cache)}. Columns: see the README's",
         "Evaluation section.",
         "",
         "## The paper's experiments, row by row",
@@ -149,10 +158,11 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
 
 def _set_section(
     file: str, title: str, baselines: tuple[str, ...], models: list[ModelInfo], scenarios_dir: Path, out: Path,
-    figures: Path, num_envs: int, strip: bool = False,
+    figures: Path, num_envs: int, cache: EvaluationCache | None = None, strip: bool = False,
 ) -> tuple[str, dict[str, Summary]]:
     """Evaluate the ``baselines`` and every model (sampled, and most likely action) on one set.
 
+    :param cache: where finished evaluations are looked up first and stored after (None: evaluate all).
     :param strip: show the typical episode as a PNG strip of snapshots (for long episodes on large
         grids, whose GIF would weigh megabytes) instead of a GIF of every step.
     :return: the set's Markdown section (its table, and a GIF or strip of the best learned agent's
@@ -161,11 +171,14 @@ def _set_section(
     from covrl.evaluation.render import render_episode
 
     scenarios = read_scenarios(scenarios_dir / file)
-    agents = [make_agent(name) for name in baselines]
+    agents = [_Planned(name, lambda name=name: make_agent(name), {"agent": name, "seed": 0}) for name in baselines]
     for model in models:
-        agents.append(load_model_agent(model.path, deterministic=False, name=f"{model.name} (sampled)"))
-        agents.append(load_model_agent(model.path, deterministic=True, name=f"{model.name} (most likely action)"))
-    evaluations = run_agents(agents, scenarios, num_envs=num_envs)
+        digest = file_digest(model.path)
+        for deterministic, mode in ((False, "sampled"), (True, "most likely action")):
+            label = f"{model.name} ({mode})"
+            build = lambda path=model.path, d=deterministic, label=label: load_model_agent(path, deterministic=d, name=label)  # noqa: E731
+            agents.append(_Planned(label, build, {"model": digest, "deterministic": deterministic, "seed": 0}))
+    evaluations, cached = _evaluate(agents, scenarios, scenarios_dir / file, num_envs, cache)
     by_agent, best = {}, None
     for evaluation in evaluations:
         metrics = [episode_metrics(e, scenarios[e.scenario]) for e in evaluation.episodes]
@@ -184,8 +197,41 @@ def _set_section(
             render_episode(typical, scenario, figure, cell=max(8, 288 // scenario.width) if strip else 32)
             lines += [f"A typical episode of {best[1].agent} (median length of its successes, {typical.steps} steps):", ""]
             lines += [f"![{title}]({_link(figure, out)})", ""]
-    print(f"{file}: {len(scenarios)} layouts x {len(agents)} agents done", file=sys.stderr)
+    print(f"{file}: {len(scenarios)} layouts x {len(agents)} agents done ({cached} from the cache)", file=sys.stderr)
     return "\n".join(lines), by_agent
+
+
+@dataclass(frozen=True)
+class _Planned:
+    """An agent to evaluate: its row label, how to build it, and what identifies it in the cache."""
+
+    label: str
+    build: Callable[[], Agent]
+    identity: dict
+
+
+def _evaluate(agents: list[_Planned], scenarios: list, scenarios_file: Path, num_envs: int,
+              cache: EvaluationCache | None) -> tuple[list[Evaluation], int]:
+    """Each agent's evaluation, in order, from ``cache`` where it holds one, else run (and stored in it).
+
+    :return: the evaluations and how many came from the cache.
+    """
+    keys = [cache.key({"label": a.label, **a.identity}, scenarios_file) if cache else None for a in agents]
+    found = [cache.get(key) if cache else None for key in keys]
+    todo = [i for i, evaluation in enumerate(found) if evaluation is None]
+    if todo:
+        for i, evaluation in zip(todo, run_agents([agents[i].build() for i in todo], scenarios, num_envs=num_envs)):
+            found[i] = evaluation
+            if cache is not None:
+                cache.put(keys[i], evaluation)
+    return found, len(agents) - len(todo)  # type: ignore[return-value]
+
+
+def _cached(cache: EvaluationCache | None) -> str:
+    """How many evaluations came from the cache, for the document's header (nothing without one)."""
+    if cache is None or not cache.hits:
+        return ""
+    return f" ({cache.hits} of {cache.hits + cache.misses} evaluations taken from the cache of earlier runs)"
 
 
 def _beyond_part(beyond: dict[str, dict[str, Summary]], size_free: list[ModelInfo]) -> list[str]:
@@ -366,6 +412,10 @@ def add_results_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
     parser.add_argument("--scenarios", default="scenarios", metavar="DIR", help="folder of the scenario sets (default %(default)s)")
     parser.add_argument("--out", default="RESULTS.md", metavar="FILE", help="Markdown file to write (default %(default)s)")
     parser.add_argument("--figures", default="results", metavar="DIR", help="folder for the episode GIFs (default %(default)s)")
+    parser.add_argument("--cache", default=DEFAULT_CACHE, metavar="DIR",
+                        help="folder of finished evaluations, reused while the agent, the scenario file and the code "
+                        "that plays the episodes are unchanged (default %(default)s)")  # fmt: skip
+    parser.add_argument("--no-cache", action="store_true", help="evaluate everything again, and store nothing")
     parser.set_defaults(func=run_results)
     return parser
 
@@ -378,5 +428,6 @@ def run_results(args: argparse.Namespace) -> int:
             return 2
     out = Path(args.out).resolve()
     figures = Path(args.figures).resolve()
-    print(f"wrote {write_results(Path(args.models), Path(args.scenarios), out, figures)}")
+    cache = None if args.no_cache else EvaluationCache(args.cache)
+    print(f"wrote {write_results(Path(args.models), Path(args.scenarios), out, figures, cache=cache)}")
     return 0

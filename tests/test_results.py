@@ -26,13 +26,16 @@ def test_results_tables_for_every_set(tmp_path):
     for name in ("paper-ppo-500k.zip", "a2c-nsteps32-500k.zip", "local-floor-planner.zip"):
         shutil.copy(REPO_ROOT / "models" / name, models / name)
     out = tmp_path / "RESULTS.md"
-    done = subprocess.run(
-        [sys.executable, "-m", "covrl", "results", "--models", str(models), "--scenarios", str(scenarios),
-         "--out", str(out), "--figures", str(tmp_path / "figures")],
-        capture_output=True, text=True, timeout=240, cwd=REPO_ROOT,
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr
+    done = _results(models, scenarios, out, tmp_path)
+    assert "agents done (0 from the cache)" in done.stderr
     text = out.read_text()
+    # Run again: every evaluation comes from the cache, and the document is the same but for its timing.
+    again = _results(models, scenarios, tmp_path / "again.md", tmp_path)
+    counts = re.findall(r"x (\d+) agents done \((\d+) from the cache\)", again.stderr)
+    assert len(counts) == 4 and all(total == cached for total, cached in counts), again.stderr
+    second = (tmp_path / "again.md").read_text()
+    assert "evaluations taken from the cache of earlier runs" in second
+    assert _untimed(second) == _untimed(text)
     _beyond_checks(text, beyond)
     for table, (file, title) in TABLE_SETS.items():
         assert f"### {title} (`scenarios/{file}`)" in text
@@ -60,6 +63,20 @@ def test_results_tables_for_every_set(tmp_path):
     training = {line.split(" | ")[0].lstrip("| "): line.split(" | ") for line in table3.splitlines() if line.startswith("| ")}
     assert training["A2C 500k"][1:3] == ["-7.31 / 149.37", "none (impossible)"]
     assert re.fullmatch(r"\d+\.\d-\d+\.\d%", training["PPO 500k"][4]), training["PPO 500k"]
+
+
+def _results(models, scenarios, out, tmp_path) -> subprocess.CompletedProcess:
+    done = subprocess.run(
+        [sys.executable, "-m", "covrl", "results", "--models", str(models), "--scenarios", str(scenarios),
+         "--out", str(out), "--figures", str(tmp_path / "figures"), "--cache", str(tmp_path / "cache")],
+        capture_output=True, text=True, timeout=240, cwd=REPO_ROOT,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    return done
+
+
+def _untimed(text: str) -> str:
+    return re.sub(r"Evaluation took \d+ s( \([^)]*\))?", "Evaluation took N s", text)
 
 
 def _beyond_checks(text: str, beyond: str) -> None:

@@ -1,0 +1,144 @@
+"""A cache of finished evaluations, so that ``covrl results`` evaluates only what changed.
+
+An evaluation is deterministic: the same agent on the same scenario file, with the same code,
+plays the same episodes (the sampled moves come from a fixed seed, and do not depend on how many
+environments play at once). Each cached evaluation is one gzipped JSON file named by a key that hashes
+everything the episodes depend on:
+
+- the agent: a classical agent's name and seed, or a model's file bytes and whether it takes its
+  most likely action, and the row label;
+- the scenario file's bytes and the episode cap;
+- the code that plays the episodes (:data:`CODE`: the rules, the simulator, the protocol, the
+  agents, the networks of the checkpoints and the evaluation loop, every byte of their Python
+  files) and the versions of the libraries that compute them (:data:`LIBRARIES`).
+
+So a change to any of these files makes every key new, and the next run evaluates everything again:
+the rule is conservative, never stale. Reports (tables, figures) are built from the episodes and are
+not in the key. A file that cannot be read back is reported and evaluated again, never trusted.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import gzip
+import importlib.metadata
+import importlib.util
+import json
+import sys
+import zlib
+from pathlib import Path
+from typing import Any
+
+from covrl.evaluation.episodes import Episode
+from covrl.evaluation.runner import Evaluation
+from covrl.rules.files import write_atomic
+
+#: The covrl code that decides an evaluation's episodes: packages, or single modules.
+CODE = (
+    "covrl.rules",
+    "covrl.sim_server",
+    "covrl.protocol",
+    "covrl.agents",
+    "covrl.trainer.networks",
+    "covrl.evaluation.runner",
+    "covrl.evaluation.episodes",
+    "covrl.evaluation.evaluate_cmd",
+)
+
+#: The libraries whose versions are in the key (physics, arrays, networks, the wire format).
+LIBRARIES = ("numpy", "pymunk", "msgpack", "torch", "stable-baselines3", "sb3-contrib", "gymnasium")
+
+#: Bump when the layout of a cache file changes.
+FORMAT = 1
+
+
+def file_digest(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes, in hex."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _code_files(name: str) -> tuple[Path, list[Path]]:
+    """The folder of module or package ``name`` and its Python files (found without importing them)."""
+    spec = importlib.util.find_spec(name)
+    if spec is None or spec.origin is None:
+        raise ValueError(f"cannot find covrl module {name!r} to fingerprint the evaluation code")
+    if spec.submodule_search_locations:
+        root = Path(next(iter(spec.submodule_search_locations)))
+        return root, sorted(root.rglob("*.py"))
+    return Path(spec.origin).parent, [Path(spec.origin)]
+
+
+def code_fingerprint() -> str:
+    """A hash of every file of :data:`CODE` and the versions of :data:`LIBRARIES` (missing ones as ``-``)."""
+    digest = hashlib.sha256(f"format {FORMAT}\n".encode())
+    for name in CODE:
+        root, files = _code_files(name)
+        for path in files:
+            digest.update(f"{name}:{path.relative_to(root).as_posix()}\n".encode())
+            digest.update(path.read_bytes())
+    for library in LIBRARIES:
+        try:
+            version = importlib.metadata.version(library)
+        except importlib.metadata.PackageNotFoundError:
+            version = "-"
+        digest.update(f"{library}=={version}\n".encode())
+    return digest.hexdigest()
+
+
+class EvaluationCache:
+    """Finished evaluations on disk, one gzipped JSON file per key (``<key>.json.gz``).
+
+    :param folder: where the files live (created on the first :meth:`put`).
+    :param fingerprint: the code fingerprint in every key (default: :func:`code_fingerprint` now).
+    """
+
+    def __init__(self, folder: str | Path, fingerprint: str | None = None) -> None:
+        self.folder = Path(folder)
+        self.fingerprint = code_fingerprint() if fingerprint is None else fingerprint
+        self.hits = 0
+        self.misses = 0
+
+    def key(self, agent: dict[str, Any], scenarios_file: str | Path, max_steps: int | None = None) -> str:
+        """The key of one agent's evaluation on one scenario file.
+
+        :param agent: what identifies the agent, e.g. ``{"label": ..., "model": file_digest(zip),
+            "deterministic": False, "seed": 0}`` or ``{"label": "rollout", "agent": "rollout", "seed": 0}``
+        :param scenarios_file: the scenario file (its bytes are hashed)
+        :param max_steps: the episode cap (None: the grid's default)
+        """
+        parts = {"code": self.fingerprint, "agent": agent, "scenarios": file_digest(scenarios_file), "max_steps": max_steps}
+        return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
+
+    def get(self, key: str) -> Evaluation | None:
+        """The evaluation stored under ``key``, or None (not there, or unreadable: reported on stderr)."""
+        path = self.folder / f"{key}.json.gz"
+        if not path.is_file():
+            self.misses += 1
+            return None
+        try:
+            data = json.loads(gzip.decompress(path.read_bytes()))
+            if data.get("format") != FORMAT or data.get("key") != key:
+                raise ValueError("written for another key or format")
+            evaluation = Evaluation(str(data["agent"]), dict(data["settings"]), [Episode.from_json(e) for e in data["episodes"]])
+        except (OSError, EOFError, zlib.error, ValueError, KeyError, TypeError) as exc:
+            print(f"covrl results: ignoring the unreadable cache file {path} ({exc}); evaluating again", file=sys.stderr)
+            self.misses += 1
+            return None
+        self.hits += 1
+        return evaluation
+
+    def put(self, key: str, evaluation: Evaluation) -> Path:
+        """Store ``evaluation`` under ``key`` (atomically: a file is whole or absent)."""
+        data = {
+            "format": FORMAT,
+            "key": key,
+            "agent": evaluation.agent,
+            "settings": evaluation.settings,
+            "episodes": [episode.to_json() for episode in evaluation.episodes],
+        }
+        payload = gzip.compress(json.dumps(data, separators=(",", ":")).encode(), mtime=0)
+        return write_atomic(self.folder / f"{key}.json.gz", payload)
