@@ -1,4 +1,4 @@
-"""The compiled PPO update (trainer/compiled_update.py) is SB3's update: same seed, same data, same parameters.
+"""The compiled PPO and A2C updates (trainer/compiled_update.py, compiled_a2c_update.py) are SB3's: same seed, same data, same parameters.
 
 Each case trains from the same seed on the same layouts in this process: with SB3's
 ``PPO.train()``, with the compiled minibatch step, and with the step switched off. Rollouts
@@ -24,6 +24,7 @@ from torch._dynamo.utils import counters
 
 from covrl.sim_server.in_process import InProcessClient
 from covrl.trainer import compiled_update
+from covrl.trainer.compiled_a2c_update import CompiledA2CUpdate
 from covrl.trainer.compiled_update import CompiledPPOUpdate, compiled_update_class, worth_compiling
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
 from covrl.trainer.overlap import OverlappedA2C, OverlappedPPO
@@ -80,7 +81,7 @@ needs_cxx = pytest.mark.skipif(
 )
 def test_compiled_update_gives_sb3s_parameters(overrides: list[str], backend: str, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(compiled_update, "_BACKEND", backend)
-    monkeypatch.setattr(compiled_update, "_compiled_step", None)
+    monkeypatch.setattr(compiled_update, "_compiled_steps", {})
     compiled_cls = compiled_update_class(OverlappedPPO)
     sb3, sb3_params, sb3_log, sb3_rng = _train(OverlappedPPO, overrides)
     graphs_before = counters["stats"]["unique_graphs"]
@@ -117,10 +118,56 @@ def test_covrl_train_compiles_long_runs_only() -> None:
     assert worth_compiling(40_000_000) and not worth_compiling(10_000)
 
 
-def test_compiled_update_is_for_ppo_only() -> None:
-    with pytest.raises(ValueError, match="not a PPO"):
-        compiled_update_class(OverlappedA2C)
+def test_compiled_update_is_for_ppo_and_a2c_only() -> None:
+    from sb3_contrib import MaskablePPO
+
+    with pytest.raises(ValueError, match="MaskablePPO is neither"):
+        compiled_update_class(MaskablePPO)
     assert compiled_update_class(compiled_update_class(PPO)) is compiled_update_class(PPO)
+    assert issubclass(compiled_update_class(OverlappedA2C), CompiledA2CUpdate)
+
+
+def _train_a2c(cls: type, overrides: list[str], compile_update: bool = True) -> tuple[Any, dict[str, np.ndarray], _Recorder, Any]:
+    np.random.seed(1)
+    torch.manual_seed(0)
+    env = RemoteVecEnv(2, client=InProcessClient(), obstacles=3, seed=7)
+    try:
+        model = cls("MlpPolicy", env, seed=3, device="cpu", verbose=0, **model_kwargs(resolve_hyperparams("a2c", overrides=overrides)))
+        model.compile_update = compile_update
+        logger = _Recorder()
+        model.set_logger(logger)
+        model.initial = {k: v.detach().clone().numpy() for k, v in model.policy.state_dict().items()}
+        model.learn(total_timesteps=2 * 5 * 60)  # 60 updates of Table 1's 5 steps, 2 environments
+        params = {k: v.detach().clone().numpy() for k, v in model.policy.state_dict().items()}
+    finally:
+        env.close()
+    return model, params, logger, (np.random.get_state()[1].copy(), torch.get_rng_state().clone())
+
+
+@needs_cxx
+def test_compiled_a2c_update_gives_sb3s_parameters(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Table 1 as covrl train compiles it (normalize_advantage, off in Table 1, is PPO's code, tested above)."""
+    overrides: list[str] = []
+    monkeypatch.setattr(compiled_update, "_compiled_steps", {})
+    sb3, sb3_params, sb3_log, sb3_rng = _train_a2c(OverlappedA2C, overrides)
+    compiled, params, log, rng = _train_a2c(compiled_update_class(OverlappedA2C), overrides)
+    assert compiled.compiles_update() and not isinstance(sb3, CompiledA2CUpdate)
+    assert not compiled_update._cannot_compile, "the update was not compiled"
+    moved = max(float(np.abs(params[k] - compiled.initial[k]).max()) for k in params)
+    assert moved > 1e-3, "training did not change the parameters: the comparison would prove nothing"
+    assert compiled._n_updates == sb3._n_updates == 60
+    for key in params:
+        np.testing.assert_allclose(params[key], sb3_params[key], rtol=1e-4, atol=1e-5, err_msg=key)
+    state, sb3_state = compiled.policy.optimizer.state_dict()["state"], sb3.policy.optimizer.state_dict()["state"]
+    assert state.keys() == sb3_state.keys() and len(state) == len(params)
+    for index, entry in state.items():
+        assert float(entry["step"]) == float(sb3_state[index]["step"]) == 60
+        np.testing.assert_allclose(entry["square_avg"], sb3_state[index]["square_avg"], rtol=1e-3, atol=1e-8, err_msg=str(index))
+    np.testing.assert_array_equal(rng[0], sb3_rng[0])  # the same permutations drawn
+    assert torch.equal(rng[1], sb3_rng[1])
+    for key, value in sb3_log.last.items():
+        if key.startswith("train/") and isinstance(value, float):
+            assert log.last[key] == pytest.approx(value, rel=1e-3, abs=1e-6), key
 
 
 _NO_COMPILER = """

@@ -264,7 +264,7 @@ def test_protocol_version_mismatch_names_both_versions(tmp_path):
         (["--algo", "a2c", "--set", "batch_size=64"], "'batch_size'"),
         (["--steps", "100"], "--algo is required"),
         (["--resume", "no-such-checkpoint.zip"], "no-such-checkpoint.zip"),
-        (["--algo", "a2c", "--compile", "--steps", "100"], "--compile: only PPO's update is compiled"),
+        (["--algo", "maskable_ppo", "--compile", "--steps", "100"], "--compile: only PPO's and A2C's updates are compiled"),
         (["--algo", "ppo", "--scenarios", "no-such-layouts.jsonl"], "--scenarios no-such-layouts.jsonl"),
         (["--algo", "ppo", "--scenarios", "scenarios/obstacles5-100.jsonl", "--obstacles", "5"], "drop --obstacles"),
         (["--algo", "ppo", "--scenarios", "README.md"], "--scenarios: README.md"),

@@ -121,8 +121,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "the policy runs, for one environment too; the same training; replaces --overlap "
                         "(default: on for one environment on a simulator that offers it; --no-lookahead: off)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
-                        help="PPO: compile each minibatch step (loss, gradient, clipping, Adam) with torch.compile, "
-                        "the same update about 3.5x faster with the paper's batch of 64, after up to a minute of "
+                        help="PPO and A2C: compile each minibatch step or update (loss, gradient, clipping, Adam or "
+                        "RMSprop) with torch.compile, the same update about 3.5x faster with the paper's batch of 64 "
+                        "(PPO) or 5 (A2C), after up to a minute of "
                         "compiling (needs a C++ compiler; without one SB3's update runs after a warning) (default: "
                         "when 300k steps or more are left; --no-compile: SB3's own update)")
     parser.add_argument("--eval-scenarios", metavar="FILE",

@@ -26,6 +26,10 @@ feature extractor (covrl's observations) and torch's Adam without weight decay, 
 ``maximize`` (SB3's default optimizer). Anything else (another action space or optimizer, a
 feature extractor such as ``frontier_distance``, MaskablePPO) runs SB3's own ``train()``, and so
 does every update after ``torch.compile`` failed here (it needs a C++ compiler), after a warning.
+
+A2C's update, compiled the same way from the pieces here (:func:`policy_outputs`,
+:func:`clip_coefficient`, :class:`PolicyLoss`), is :mod:`covrl.trainer.compiled_a2c_update`;
+:func:`compiled_update_class` gives either algorithm its compiled class.
 """
 
 from __future__ import annotations
@@ -53,6 +57,33 @@ COMPILE_MIN_STEPS = 300_000
 def worth_compiling(steps_to_go: int) -> bool:
     """Whether a run with ``steps_to_go`` steps left gains from compiling (``covrl train``'s default)."""
     return steps_to_go >= COMPILE_MIN_STEPS
+
+
+def policy_outputs(policy: Any, observations: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """SB3's ``policy.evaluate_actions`` for a discrete action space and a flattening extractor.
+
+    :return: ``(log_prob, entropy, values)`` of ``actions``, each ``(batch,)``.
+    """
+    features = observations.flatten(1)  # SB3's FlattenExtractor, after preprocess_obs of a Box
+    if policy.share_features_extractor:
+        latent_pi, latent_vf = policy.mlp_extractor(features)
+    else:
+        latent_pi = policy.mlp_extractor.forward_actor(features)
+        latent_vf = policy.mlp_extractor.forward_critic(features)
+    logits = policy.action_net(latent_pi)
+    values = policy.value_net(latent_vf).flatten()
+    # torch's Categorical(logits=...): normalized logits, log_prob by index, entropy over probabilities.
+    log_probs = logits - logits.logsumexp(dim=-1, keepdim=True)
+    log_prob = log_probs.gather(1, actions[:, None]).squeeze(1)
+    entropy = -(log_probs.clamp(min=torch.finfo(log_probs.dtype).min) * log_probs.softmax(dim=-1)).sum(-1)
+    return log_prob, entropy, values
+
+
+def clip_coefficient(gradients: list[torch.Tensor], max_grad_norm: torch.Tensor) -> torch.Tensor:
+    """The factor ``torch.nn.utils.clip_grad_norm_`` scales the gradients by: the norm of the
+    per-tensor norms, one coefficient clamped at 1."""
+    total_norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g, 2.0) for g in gradients]), 2.0)
+    return torch.clamp(max_grad_norm / (total_norm + 1e-6), max=1.0)
 
 
 def ppo_minibatch_loss(
@@ -85,18 +116,7 @@ def ppo_minibatch_loss(
         entropy loss, clip fraction, approximate KL]``.
     """
     clip_range, clip_range_vf, ent_coef, vf_coef = coefficients.unbind()
-    features = observations.flatten(1)  # SB3's FlattenExtractor, after preprocess_obs of a Box
-    if policy.share_features_extractor:
-        latent_pi, latent_vf = policy.mlp_extractor(features)
-    else:
-        latent_pi = policy.mlp_extractor.forward_actor(features)
-        latent_vf = policy.mlp_extractor.forward_critic(features)
-    logits = policy.action_net(latent_pi)
-    values = policy.value_net(latent_vf).flatten()
-    # torch's Categorical(logits=...): normalized logits, log_prob by index, entropy over probabilities.
-    log_probs = logits - logits.logsumexp(dim=-1, keepdim=True)
-    log_prob = log_probs.gather(1, actions[:, None]).squeeze(1)
-    entropy = -(log_probs.clamp(min=torch.finfo(log_probs.dtype).min) * log_probs.softmax(dim=-1)).sum(-1)
+    log_prob, entropy, values = policy_outputs(policy, observations, actions)
     if normalize_advantage:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     ratio = torch.exp(log_prob - old_log_prob)
@@ -114,19 +134,24 @@ def ppo_minibatch_loss(
     return loss, stats
 
 
-class _Loss(torch.nn.Module):
-    """The policy's loss as a module, so that ``torch.func.functional_call`` can swap its parameters."""
+class PolicyLoss(torch.nn.Module):
+    """A loss of the policy as a module, so that ``torch.func.functional_call`` can swap its parameters.
 
-    def __init__(self, policy: torch.nn.Module) -> None:
+    :param policy: the SB3 policy (its parameters are ``policy.<name>``).
+    :param loss: the loss function, called as ``loss(policy, *args)``.
+    """
+
+    def __init__(self, policy: torch.nn.Module, loss: Callable[..., tuple[torch.Tensor, torch.Tensor]]) -> None:
         super().__init__()
         self.policy = policy
+        self.loss = loss
 
     def forward(self, *args: Any) -> tuple[torch.Tensor, torch.Tensor]:
-        return ppo_minibatch_loss(self.policy, *args)
+        return self.loss(self.policy, *args)
 
 
 def ppo_minibatch_step(
-    loss_module: _Loss,
+    loss_module: PolicyLoss,
     params: dict[str, torch.Tensor],
     adam: tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor]],
     hyper: torch.Tensor,
@@ -138,7 +163,7 @@ def ppo_minibatch_step(
     """
     One SB3 PPO minibatch step: the loss, its gradient, norm clipping and Adam, in place.
 
-    :param loss_module: the policy's :class:`_Loss`.
+    :param loss_module: the policy's :class:`PolicyLoss` of :func:`ppo_minibatch_loss`.
     :param params: the policy's parameters by name (``policy.<name>``), detached: updated in place.
     :param adam: Adam's state of each parameter in ``params``' order, ``(steps, exp_avg,
         exp_avg_sq)``: updated in place.
@@ -156,9 +181,7 @@ def ppo_minibatch_step(
 
     grads, (loss, stats) = torch.func.grad(loss_of, has_aux=True)(params)
     gradients = [grads[name] for name in params]
-    # torch.nn.utils.clip_grad_norm_: the norm of the per-tensor norms, one coefficient clamped at 1.
-    total_norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g, 2.0) for g in gradients]), 2.0)
-    clip = torch.clamp(max_grad_norm / (total_norm + 1e-6), max=1.0)
+    clip = clip_coefficient(gradients, max_grad_norm)
     update = stats[_APPROX_KL] <= kl_limit  # SB3 stops before the optimizer step of such a minibatch
     steps, exp_avgs, exp_avg_sqs = adam
     for param, grad, step, exp_avg, exp_avg_sq in zip(params.values(), gradients, steps, exp_avgs, exp_avg_sqs):
@@ -178,46 +201,56 @@ def ppo_minibatch_step(
     return loss, stats
 
 
-_compiled_step: Callable[..., tuple[torch.Tensor, torch.Tensor]] | None = None
+_compiled_steps: dict[Callable[..., Any], Callable[..., Any]] = {}
 _BACKEND = "inductor"  # torch.compile's; the tests check some branches with "aot_eager" (the same graph, not code-generated)
 
 
-def _step_function() -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
-    """The compiled step (compiled once per process; its graph serves every policy of the same shapes)."""
-    global _compiled_step
-    if _compiled_step is None:
-        _compiled_step = torch.compile(ppo_minibatch_step, dynamic=False, backend=_BACKEND)
-    return _compiled_step
+def compiled(step: Callable[..., Any]) -> Callable[..., Any]:
+    """``step`` compiled by ``torch.compile`` (once per process; its graph serves every policy of the same shapes)."""
+    if step not in _compiled_steps:
+        _compiled_steps[step] = torch.compile(step, dynamic=False, backend=_BACKEND)
+    return _compiled_steps[step]
 
 
 _cannot_compile = False  # torch.compile failed in this process: SB3's train() from then on
 
 
-class CompiledPPOUpdate:
-    """Mixin for SB3's ``PPO`` (before it in the bases): ``train()`` with the compiled minibatch step.
+class CompiledUpdate:
+    """What the compiled updates share: the ``compile_update`` switch and the set-ups they cover.
 
-    ``compile_update`` (default True) turns it off per model; set-ups the step does not cover
-    use SB3's ``train()`` (see the module's docstring).
+    ``compile_update`` (default True) turns the compiled update off per model; set-ups it does not
+    cover use SB3's own ``train()`` (see the module's docstring).
     """
 
     compile_update: bool = True
 
-    def compiles_update(self) -> bool:
-        """Whether :meth:`train` runs the compiled step for this model (else SB3's own ``train()``)."""
+    def _compilable(self, optimizer_class: type) -> bool:
+        """Whether compiling is on and the model is a covered set-up with a ``optimizer_class`` optimizer."""
         model: Any = self
         optimizer = model.policy.optimizer
         group = optimizer.param_groups[0] if len(optimizer.param_groups) == 1 else {}
         return (
             self.compile_update
             and not _cannot_compile
-            and isinstance(self, PPO)
             and isinstance(model.action_space, spaces.Discrete)
             and isinstance(model.observation_space, spaces.Box)
             and isinstance(model.policy.features_extractor, FlattenExtractor)
-            and type(optimizer) is torch.optim.Adam
+            and type(optimizer) is optimizer_class
             and len(group.get("params", ())) == len(list(model.policy.parameters()))
-            and not group.get("amsgrad") and not group.get("maximize") and group.get("weight_decay") == 0
+            and not group.get("maximize") and group.get("weight_decay") == 0
             and not group.get("capturable") and not group.get("differentiable")
+        )  # fmt: skip
+
+
+class CompiledPPOUpdate(CompiledUpdate):
+    """Mixin for SB3's ``PPO`` (before it in the bases): ``train()`` with the compiled minibatch step."""
+
+    def compiles_update(self) -> bool:
+        """Whether :meth:`train` runs the compiled step for this model (else SB3's own ``train()``)."""
+        model: Any = self
+        return (
+            isinstance(self, PPO) and self._compilable(torch.optim.Adam)
+            and not model.policy.optimizer.param_groups[0].get("amsgrad")
         )  # fmt: skip
 
     def train(self) -> None:
@@ -236,11 +269,11 @@ class CompiledPPOUpdate:
         as_tensor = lambda values: torch.tensor(values, dtype=torch.float32, device=model.device)  # noqa: E731
         hyper = as_tensor([group["lr"], *group["betas"], group["eps"], model.max_grad_norm, kl_limit])
         coefficients = as_tensor([clip_range, clip_range_vf or 0.0, model.ent_coef, model.vf_coef])
-        loss_module = _Loss(policy)
+        loss_module = PolicyLoss(policy, ppo_minibatch_loss)
         params = {f"policy.{name}": p.detach() for name, p in policy.named_parameters()}
         adam = _adam_state(optimizer, list(policy.parameters()))
         random_state = np.random.get_state()
-        data = _buffer_tensors(model.rollout_buffer, model.device)
+        data = buffer_tensors(model.rollout_buffer, model.device)
         size = data[0].shape[0]
         batch_size = model.batch_size or size
         stats: list[torch.Tensor] = []
@@ -255,11 +288,11 @@ class CompiledPPOUpdate:
                 minibatch = tuple(tensor[index] for tensor in data)
                 arguments = (loss_module, params, adam, hyper, minibatch, coefficients, normalize, clip_range_vf is not None)
                 try:
-                    loss, minibatch_stats = _step_function()(*arguments)
+                    loss, minibatch_stats = compiled(ppo_minibatch_step)(*arguments)
                 except Exception as exc:  # torch.compile's backends raise their own types
                     if stats:  # only the first step compiles: a later failure is not this machine's
                         raise
-                    _give_up_compiling(exc)
+                    give_up_compiling(exc, "PPO")
                     np.random.set_state(random_state)  # nothing changed: SB3's update from the start
                     return super().train()  # type: ignore[misc]
                 stats.append(minibatch_stats)
@@ -288,7 +321,7 @@ def _adam_state(optimizer: torch.optim.Adam, params: list[torch.Tensor]) -> tupl
     return tuple([optimizer.state[p][key] for p in params] for key in ("step", "exp_avg", "exp_avg_sq"))
 
 
-def _buffer_tensors(buffer: Any, device: torch.device) -> list[torch.Tensor]:
+def buffer_tensors(buffer: Any, device: torch.device) -> list[torch.Tensor]:
     """The rollout buffer as flat tensors ``[observations, actions, values, log_probs, advantages,
     returns]``, flattened in place first when ``RolloutBuffer.get`` has not done so yet."""
     if not buffer.generator_ready:
@@ -303,13 +336,13 @@ def _buffer_tensors(buffer: Any, device: torch.device) -> list[torch.Tensor]:
     ]  # fmt: skip
 
 
-def _give_up_compiling(exc: Exception) -> None:
-    """Say once that this process cannot compile, and use SB3's update from now on."""
+def give_up_compiling(exc: Exception, algo: str) -> None:
+    """Say once that this process cannot compile ``algo``'s update, and use SB3's updates from now on."""
     global _cannot_compile
     _cannot_compile = True
     lines = str(exc).strip().splitlines()
     warnings.warn(
-        f"torch.compile could not compile PPO's update ({lines[0] if lines else type(exc).__name__}); SB3's own "
+        f"torch.compile could not compile {algo}'s update ({lines[0] if lines else type(exc).__name__}); SB3's own "
         "update runs instead, the same update about 3x slower. Install a C++ compiler (apt-get install g++) to "
         "compile it, or pass --no-compile to silence this.",
         RuntimeWarning,
@@ -339,15 +372,24 @@ _COMPILED_CLASSES: dict[type, type] = {}
 
 def compiled_update_class(cls: type) -> type:
     """
-    ``cls`` with :class:`CompiledPPOUpdate`'s ``train()`` (its models save and load as ``cls``'s).
+    ``cls`` with a compiled ``train()`` (its models save and load as ``cls``'s): PPO's
+    :class:`CompiledPPOUpdate`, or A2C's :class:`~covrl.trainer.compiled_a2c_update.CompiledA2CUpdate`.
 
-    :param cls: SB3's ``PPO`` or a subclass of it (e.g. :class:`~covrl.trainer.overlap.OverlappedPPO`).
-    :raises ValueError: for a class that is not a PPO (A2C's update is one step per rollout: nothing to gain).
+    :param cls: SB3's ``PPO`` or ``A2C``, or a subclass (e.g. :class:`~covrl.trainer.overlap.OverlappedPPO`).
+    :raises ValueError: for another algorithm (MaskablePPO keeps its own update).
     """
-    if not issubclass(cls, PPO):
-        raise ValueError(f"the compiled update is PPO's: {cls.__name__} is not a PPO")
-    if issubclass(cls, CompiledPPOUpdate):
+    from stable_baselines3 import A2C
+
+    from covrl.trainer.compiled_a2c_update import CompiledA2CUpdate
+
+    if issubclass(cls, CompiledUpdate):
         return cls
+    if issubclass(cls, PPO):
+        mixin: type = CompiledPPOUpdate
+    elif issubclass(cls, A2C):
+        mixin = CompiledA2CUpdate
+    else:
+        raise ValueError(f"only PPO's and A2C's updates are compiled: {cls.__name__} is neither")
     if cls not in _COMPILED_CLASSES:
-        _COMPILED_CLASSES[cls] = type(f"Compiled{cls.__name__}", (CompiledPPOUpdate, cls), {"__doc__": cls.__doc__})
+        _COMPILED_CLASSES[cls] = type(f"Compiled{cls.__name__}", (mixin, cls), {"__doc__": cls.__doc__})
     return _COMPILED_CLASSES[cls]

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from stable_baselines3 import PPO
+from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.vec_env import VecEnv
 
 from covrl.agents.checkpoints import algorithm_class, read_settings, renamed_objects, run_dir_of, save_checkpoint
@@ -47,7 +47,7 @@ from covrl.trainer.callbacks import (
     paper_milestones,
     step_checkpoint_name,
 )
-from covrl.trainer.compiled_update import CompiledPPOUpdate, compiled_update_class, worth_compiling
+from covrl.trainer.compiled_update import CompiledUpdate, compiled_update_class, worth_compiling
 from covrl.trainer.eager_vec_env import EagerRemoteVecEnv
 from covrl.trainer.grouped_vec_env import split_groups
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
@@ -492,8 +492,9 @@ def run_training(
     :param lookahead: steps answered from the simulators' lookaheads while their requests are in
         flight (:mod:`covrl.protocol.lookahead`, protocol 1.4); the same training; takes the place of ``overlap``.
         ``None``: with one environment on simulators that offer it (:func:`default_lookahead`).
-    :param compile_update: PPO's minibatch step compiled by ``torch.compile``
-        (:mod:`covrl.trainer.compiled_update`: the same update, faster); False: SB3's ``train()``;
+    :param compile_update: PPO's minibatch step or A2C's update compiled by ``torch.compile``
+        (:mod:`covrl.trainer.compiled_update`, :mod:`covrl.trainer.compiled_a2c_update`: the same
+        update, faster); False: SB3's ``train()``;
         ``None``: compile when at least 300k steps are left (compiling takes up to a minute).
     :param scenarios: a scenario file whose layouts (obstacles and start) the run trains on instead of
         random ones, dealt in turn and again from the first; not with ``obstacles``, ``width`` or
@@ -551,8 +552,8 @@ def run_training(
     local_sim = connect is None and zenoh_config is None
     if local_sim and len(sim_ids) > 1:
         raise UsageError("several --sim need --connect: without it one local simulator is started")
-    if compile_update and algo != "ppo":
-        raise UsageError(f"--compile: only PPO's update is compiled; {algo} trains with its own update (drop --compile)")
+    if compile_update and algo not in ("ppo", "a2c"):
+        raise UsageError(f"--compile: only PPO's and A2C's updates are compiled; {algo} trains with its own update (drop --compile)")
     if steps < 1 or (n_envs is not None and n_envs < 1) or (save_every is not None and save_every < 1):
         raise UsageError("--steps, --n-envs and --save-every must be positive")
     if max_steps is not None and max_steps < 1:
@@ -597,7 +598,7 @@ def run_training(
 
         # 3. The model.
         cls = overlapped_class(algorithm_class(algo))  # SB3's own loop on an ungrouped env (--no-overlap)
-        if issubclass(cls, PPO):
+        if issubclass(cls, (PPO, A2C)):
             cls = compiled_update_class(cls)
         if resume is not None:
             model = load_on(cls, resume, sims.env, device)
@@ -607,7 +608,7 @@ def run_training(
             # A copy: SB3 writes into policy_kwargs (A2C adds its optimizer class), settings stay JSON.
             model = cls("MlpPolicy", sims.env, seed=seed, device=device, verbose=0, **model_kwargs(hyperparams))
         run_dir.mkdir(parents=True, exist_ok=True)
-        if isinstance(model, CompiledPPOUpdate):
+        if isinstance(model, CompiledUpdate):
             model.compile_update = worth_compiling(steps - model.num_timesteps) if compile_update is None else compile_update
         model.set_logger(training_logger(run_dir, verbose))
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
