@@ -184,7 +184,7 @@ def _gym(rows: list[dict[str, Any]]) -> list[str]:
 def _update(rows: list[dict[str, Any]]) -> list[str]:
     body = [[r["variant"], str(r["minibatches"]), f"{r['ms_per_minibatch']:.2f}", _ratio(r["speedup"])] for r in rows]
     return [
-        "## The PPO update, by optimizer and loss",
+        "## The PPO and A2C updates, by optimizer and loss",
         "",
         "One `PPO.train()` with the paper's Table 2 (batch 64, 10 epochs) on one filled rollout "
         "buffer of 2048 steps (16 environments x 128), from the same parameters each time. "
@@ -193,7 +193,10 @@ def _update(rows: list[dict[str, Any]]) -> list[str]:
         "`tests/test_fused_adam.py`); *compiled step*: each minibatch step (loss, gradient, clipping, "
         "Adam) compiled by `torch.compile` (`trainer/compiled_update.py`, what `covrl train` runs when "
         "300k steps or more are left; the same parameters within float rounding, `tests/test_compiled_update.py`; compiled "
-        f"before timing). Medians over {rows[0]['repeats']} repeats, in alternation.",
+        f"before timing). Medians over {rows[0]['repeats']} repeats, in alternation. Then A2C with Table 1 (one "
+        "environment, `n_steps` 5: one update of five samples every five steps): SB3's `A2C.train()` against the "
+        "whole update compiled (`trainer/compiled_a2c_update.py`, RMSprop's arithmetic), from the same parameters and "
+        f"RMSprop state each time, medians over {rows[-1]['repeats']} in alternation.",
         "",
         *_table(["update", "minibatches", "ms per minibatch", "speed-up"], body),
         "",

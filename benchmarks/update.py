@@ -1,4 +1,4 @@
-"""Suite ``update``: the cost of one PPO gradient update with the paper's settings, by optimizer.
+"""Suite ``update``: the cost of one PPO and one A2C gradient update with the paper's settings.
 
 With Table 2 (``n_steps`` 2048, ``batch_size`` 64, 10 epochs, 64-64 networks) the update, not
 the simulator, bounds training: 320 minibatch steps per rollout of 2048 environment steps, each
@@ -10,6 +10,10 @@ steps, in this process) and times ``PPO.train()`` on it, per minibatch, with:
 - ``fused``: Adam's fused kernel (covrl's default, :func:`covrl.trainer.hyperparams.model_kwargs`);
 - ``compiled step``: each minibatch step (loss, gradient, clipping, Adam's arithmetic) compiled
   by ``torch.compile`` (:mod:`covrl.trainer.compiled_update`, what ``covrl train`` runs for long PPO runs).
+
+Then A2C with Table 1 (one environment, ``n_steps`` 5: an update on five samples every five
+steps): SB3's ``A2C.train()`` against the whole update compiled
+(:mod:`covrl.trainer.compiled_a2c_update`).
 
 All give the same parameters within float rounding (``tests/test_fused_adam.py``,
 ``tests/test_compiled_update.py``); the step is compiled in the warm-up, before timing.
@@ -76,14 +80,48 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     for _ in range(repeats):
         for name, variant in VARIANTS.items():
             seconds[name].append(_time_update(model, start, variant))
-    base = median(seconds["for-loop"])
+    return _rows(seconds, "for-loop", minibatches, repeats) + _a2c_rows(quick)
+
+
+def _rows(seconds: dict[str, list[float]], base: str, minibatches: int, repeats: int) -> list[dict[str, Any]]:
+    """One report row per variant: median ms per minibatch, and the speed-up over ``base``."""
     return [
         {
             "variant": name,
             "minibatches": minibatches,
             "repeats": repeats,
             "ms_per_minibatch": 1000 * median(times) / minibatches,
-            "speedup": base / median(times),
+            "speedup": median(seconds[base]) / median(times),
         }
         for name, times in seconds.items()
     ]
+
+
+def _a2c_rows(quick: bool) -> list[dict[str, Any]]:
+    """A2C with Table 1: SB3's ``train()`` and the compiled one on one filled buffer of 5 steps."""
+    params = resolve_hyperparams("a2c")
+    env = RemoteVecEnv(1, client=InProcessClient(), obstacles=5, seed=0)
+    try:
+        model = compiled_update_class(algorithm_class("a2c"))("MlpPolicy", env, seed=0, device="cpu", verbose=0, **model_kwargs(params))
+        model.learn(total_timesteps=params["n_steps"])  # fills the rollout buffer (and updates once)
+    finally:
+        env.close()
+    start = copy.deepcopy(model.policy.state_dict())
+    optimizer = copy.deepcopy(model.policy.optimizer.state_dict())
+    variants = {"A2C (Table 1): SB3's update": False, "A2C (Table 1): compiled update": True}
+    seconds: dict[str, list[float]] = {name: [] for name in variants}
+
+    def update(compiled: bool) -> float:
+        model.compile_update = compiled
+        model.policy.load_state_dict(start)
+        model.policy.optimizer.load_state_dict(optimizer)
+        began = time.perf_counter()
+        model.train()
+        return time.perf_counter() - began
+
+    for compiled in (True, False):  # warm-up; compiles the update
+        update(compiled)
+    for _ in range(20 if quick else 500):
+        for name, compiled in variants.items():
+            seconds[name].append(update(compiled))
+    return _rows(seconds, "A2C (Table 1): SB3's update", 1, len(seconds["A2C (Table 1): SB3's update"]))
