@@ -186,6 +186,15 @@ with warnings.catch_warnings(record=True) as caught:
     model.learn(total_timesteps=128)
 print("WARNINGS", [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)])
 print("STEPS", model.num_timesteps)
+from covrl.trainer import compiled_update
+from covrl.trainer.overlap import OverlappedA2C
+compiled_update._cannot_compile = False  # A2C's fallback too, in the same process
+a2c = compiled_update_class(OverlappedA2C)("MlpPolicy", env, seed=0, device="cpu", **model_kwargs(resolve_hyperparams("a2c")))
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    a2c.learn(total_timesteps=40)
+print("A2C WARNINGS", [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)])
+print("A2C UPDATES", a2c._n_updates)
 """
 
 
@@ -199,3 +208,6 @@ def test_without_a_cxx_compiler_training_goes_on_with_sb3s_update_after_a_warnin
     assert warned and "could not compile" in warned[0] and "g++" in warned[0], done.stdout + done.stderr[-2000:]
     assert warned[0].count("could not compile") == 1
     assert "STEPS 128" in done.stdout
+    a2c = [line for line in done.stdout.splitlines() if line.startswith("A2C WARNINGS")]
+    assert a2c and a2c[0].count("could not compile A2C's update") == 1, done.stdout
+    assert "A2C UPDATES 4" in done.stdout  # 40 steps on 2 environments, SB3's update every 5

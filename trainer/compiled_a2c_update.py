@@ -44,6 +44,8 @@ from covrl.trainer.compiled_update import (
 # Indices of the statistics the step returns.
 _POLICY_LOSS, _VALUE_LOSS, _ENTROPY_LOSS = range(3)
 
+_ran = False  # the compiled update has run in this process (so compiling works here)
+
 
 def a2c_loss(
     policy: Any,
@@ -151,14 +153,16 @@ class CompiledA2CUpdate(CompiledUpdate):
         params = {f"policy.{name}": p.detach() for name, p in policy.named_parameters()}
         arguments = (PolicyLoss(policy, a2c_loss), params, _rmsprop_state(optimizer, list(policy.parameters())), hyper,
                      batch, coefficients, model.normalize_advantage)  # fmt: skip
+        global _ran
         try:
             stats = compiled(a2c_step)(*arguments).cpu().numpy()
         except Exception as exc:  # torch.compile's backends raise their own types
-            if model._n_updates:  # only the first update compiles: a later failure is not this machine's
+            if _ran:  # it compiled and ran in this process before: a later failure is not this machine's
                 raise
             give_up_compiling(exc, "A2C")
             np.random.set_state(random_state)  # nothing changed: SB3's update from the start
             return super().train()  # type: ignore[misc]
+        _ran = True
         model._n_updates += 1
         model.logger.record("train/n_updates", model._n_updates, exclude="tensorboard")
         model.logger.record("train/explained_variance", explained_variance(buffer.values.flatten(), buffer.returns.flatten()))
