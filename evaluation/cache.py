@@ -1,13 +1,13 @@
 """A cache of finished evaluations, so that ``covrl results`` evaluates only what changed.
 
-An evaluation is deterministic: the same agent on the same scenario file, with the same code,
-plays the same episodes (the sampled moves come from a fixed seed, and do not depend on how many
-environments play at once). Each cached evaluation is one gzipped JSON file named by a key that hashes
-everything the episodes depend on:
+An evaluation is deterministic: the same agent on the same scenario file, with the same code and
+the same number of environments stepped together, plays the same episodes (sampled moves come
+from a fixed seed, drawn per batch of environments). Each cached evaluation is one gzipped JSON
+file named by a key that hashes everything the episodes depend on:
 
 - the agent: a classical agent's name and seed, or a model's file bytes and whether it takes its
   most likely action, and the row label;
-- the scenario file's bytes and the episode cap;
+- the scenario file's bytes, the episode cap and the number of environments asked for;
 - the code that plays the episodes (:data:`CODE`: the rules, the simulator, the protocol, the
   agents, the networks of the checkpoints and the evaluation loop, every byte of their Python
   files) and the versions of the libraries that compute them (:data:`LIBRARIES`).
@@ -102,15 +102,17 @@ class EvaluationCache:
         self.hits = 0
         self.misses = 0
 
-    def key(self, agent: dict[str, Any], scenarios_file: str | Path, max_steps: int | None = None) -> str:
+    def key(self, agent: dict[str, Any], scenarios_file: str | Path, num_envs: int, max_steps: int | None = None) -> str:
         """The key of one agent's evaluation on one scenario file.
 
         :param agent: what identifies the agent, e.g. ``{"label": ..., "model": file_digest(zip),
             "deterministic": False, "seed": 0}`` or ``{"label": "rollout", "agent": "rollout", "seed": 0}``
         :param scenarios_file: the scenario file (its bytes are hashed)
+        :param num_envs: the environments asked for (sampled moves depend on the batch)
         :param max_steps: the episode cap (None: the grid's default)
         """
-        parts = {"code": self.fingerprint, "agent": agent, "scenarios": file_digest(scenarios_file), "max_steps": max_steps}
+        parts = {"code": self.fingerprint, "agent": agent, "scenarios": file_digest(scenarios_file),
+                 "num_envs": num_envs, "max_steps": max_steps}  # fmt: skip
         return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
 
     def get(self, key: str) -> Evaluation | None:

@@ -216,7 +216,7 @@ def _evaluate(agents: list[_Planned], scenarios: list, scenarios_file: Path, num
 
     :return: the evaluations and how many came from the cache.
     """
-    keys = [cache.key({"label": a.label, **a.identity}, scenarios_file) if cache else None for a in agents]
+    keys = [cache.key({"label": a.label, **a.identity}, scenarios_file, num_envs) if cache else None for a in agents]
     found = [cache.get(key) if cache else None for key in keys]
     todo = [i for i, evaluation in enumerate(found) if evaluation is None]
     if todo:

@@ -86,8 +86,9 @@ def evaluate(
 
     A simulator bounds what one request may cost (covrl's: PROTOCOL.md 4.2, a work budget), so a
     session of many environments on a large grid may be refused with ``invalid_settings``: then
-    the session is asked for again with half the environments, down to one (the results do not
-    depend on how many play at once).
+    the session is asked for again with half the environments, down to one (the episodes of the
+    planners and of policies taking their most likely move do not depend on how many play at
+    once; those of agents that sample their moves do, since the draws are made per batch).
 
     :param open_session: creates a session from settings, e.g. ``lambda s: client.create(**s)``.
     :param agent: the agent.

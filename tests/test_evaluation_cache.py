@@ -21,7 +21,7 @@ def test_a_stored_evaluation_comes_back_episode_for_episode(tmp_path):
     write_scenarios(scenarios_file, read_scenarios(REPO_ROOT / "scenarios" / "obstacles5-100.jsonl")[:5])
     evaluation = _evaluation(read_scenarios(scenarios_file))
     cache = EvaluationCache(tmp_path / "cache")
-    key = cache.key({"agent": "rollout", "seed": 0}, scenarios_file)
+    key = cache.key({"agent": "rollout", "seed": 0}, scenarios_file, 64)
     assert cache.get(key) is None and cache.misses == 1
     cache.put(key, evaluation)
     back = cache.get(key)
@@ -30,27 +30,28 @@ def test_a_stored_evaluation_comes_back_episode_for_episode(tmp_path):
     assert [e.to_json() for e in back.episodes] == [e.to_json() for e in evaluation.episodes]
 
 
-def test_the_key_changes_with_the_agent_the_scenario_bytes_the_cap_and_the_code(tmp_path):
+def test_the_key_changes_with_the_agent_the_scenario_bytes_the_batch_the_cap_and_the_code(tmp_path):
     scenarios_file = tmp_path / "s.jsonl"
     scenarios = read_scenarios(REPO_ROOT / "scenarios" / "open-100.jsonl")
     write_scenarios(scenarios_file, scenarios[:3])
     cache = EvaluationCache(tmp_path, fingerprint=code_fingerprint())
     assert len(cache.fingerprint) == 64 and cache.fingerprint == code_fingerprint()  # stable while the code is
     agent = {"agent": "rollout", "seed": 0}
-    keys = {cache.key(agent, scenarios_file)}
-    keys.add(cache.key({"agent": "rollout", "seed": 1}, scenarios_file))
-    keys.add(cache.key(agent, scenarios_file, max_steps=200))
-    keys.add(EvaluationCache(tmp_path, fingerprint="other code").key(agent, scenarios_file))
+    keys = {cache.key(agent, scenarios_file, 64)}
+    keys.add(cache.key({"agent": "rollout", "seed": 1}, scenarios_file, 64))
+    keys.add(cache.key(agent, scenarios_file, 64, max_steps=200))
+    keys.add(cache.key(agent, scenarios_file, 16))  # sampled moves are drawn per batch
+    keys.add(EvaluationCache(tmp_path, fingerprint="other code").key(agent, scenarios_file, 64))
     write_scenarios(scenarios_file, scenarios[:4])
-    keys.add(cache.key(agent, scenarios_file))
-    assert len(keys) == 5
+    keys.add(cache.key(agent, scenarios_file, 64))
+    assert len(keys) == 6
 
 
 def test_an_unreadable_file_is_reported_and_evaluated_again(tmp_path, capsys):
     cache = EvaluationCache(tmp_path, fingerprint="x")
     scenarios_file = tmp_path / "s.jsonl"
     write_scenarios(scenarios_file, read_scenarios(REPO_ROOT / "scenarios" / "open-100.jsonl")[:2])
-    key = cache.key({"agent": "rollout", "seed": 0}, scenarios_file)
+    key = cache.key({"agent": "rollout", "seed": 0}, scenarios_file, 64)
     for content in (b"not gzip", gzip.compress(b"{not json"), gzip.compress(b'{"format": 1, "key": "another"}')):
         (tmp_path / f"{key}.json.gz").write_bytes(content)
         assert cache.get(key) is None
