@@ -37,6 +37,7 @@ from covrl.trainer.compiled_update import (
     buffer_tensors,
     clip_coefficient,
     compiled,
+    float_tensor,
     give_up_compiling,
     policy_outputs,
 )
@@ -132,18 +133,12 @@ class CompiledA2CUpdate(CompiledUpdate):
             and not group.get("momentum") and not group.get("centered")
         )  # fmt: skip
 
-    def train(self) -> None:
+    def _compiled_train(self, policy: Any, optimizer: torch.optim.Optimizer) -> None:
         """One A2C update on the rollout buffer: SB3's ``A2C.train()``, compiled."""
-        if not self.compiles_update():
-            return super().train()  # type: ignore[misc]
         model: Any = self
-        policy, optimizer = model.policy, model.policy.optimizer
-        policy.set_training_mode(True)
-        model._update_learning_rate(optimizer)
         group = optimizer.param_groups[0]
-        as_tensor = lambda values: torch.tensor(values, dtype=torch.float32, device=model.device)  # noqa: E731
-        hyper = as_tensor([group["lr"], group["alpha"], group["eps"], model.max_grad_norm])
-        coefficients = as_tensor([model.ent_coef, model.vf_coef])
+        hyper = float_tensor([group["lr"], group["alpha"], group["eps"], model.max_grad_norm], model.device)
+        coefficients = float_tensor([model.ent_coef, model.vf_coef], model.device)
         buffer = model.rollout_buffer
         random_state = np.random.get_state()
         order = np.random.permutation(buffer.buffer_size * buffer.n_envs)  # as RolloutBuffer.get draws it

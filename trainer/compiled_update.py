@@ -241,6 +241,29 @@ class CompiledUpdate:
             and not group.get("capturable") and not group.get("differentiable")
         )  # fmt: skip
 
+    def compiles_update(self) -> bool:
+        """Whether :meth:`train` runs the compiled update for this model (else SB3's own ``train()``)."""
+        raise NotImplementedError
+
+    def train(self) -> None:
+        """One update on the rollout buffer: SB3's ``train()``, compiled where :meth:`compiles_update` allows."""
+        if not self.compiles_update():
+            return super().train()  # type: ignore[misc]
+        model: Any = self
+        # What every SB3 train() does first: training mode on, the learning rate of this progress.
+        model.policy.set_training_mode(True)
+        model._update_learning_rate(model.policy.optimizer)
+        self._compiled_train(model.policy, model.policy.optimizer)
+
+    def _compiled_train(self, policy: Any, optimizer: torch.optim.Optimizer) -> None:
+        """The compiled update (after SB3's first steps); may fall back to ``super().train()``."""
+        raise NotImplementedError
+
+
+def float_tensor(values: list[float], device: torch.device) -> torch.Tensor:
+    """``values`` as one float32 tensor (hyperparameters passed to a compiled step, so that a schedule does not recompile)."""
+    return torch.tensor(values, dtype=torch.float32, device=device)
+
 
 class CompiledPPOUpdate(CompiledUpdate):
     """Mixin for SB3's ``PPO`` (before it in the bases): ``train()`` with the compiled minibatch step."""
@@ -253,22 +276,16 @@ class CompiledPPOUpdate(CompiledUpdate):
             and not model.policy.optimizer.param_groups[0].get("amsgrad")
         )  # fmt: skip
 
-    def train(self) -> None:
+    def _compiled_train(self, policy: Any, optimizer: torch.optim.Optimizer) -> None:
         """One PPO update on the rollout buffer: SB3's ``PPO.train()``, each minibatch step compiled."""
-        if not self.compiles_update():
-            return super().train()  # type: ignore[misc]
         model: Any = self
-        policy, optimizer = model.policy, model.policy.optimizer
-        policy.set_training_mode(True)
-        model._update_learning_rate(optimizer)
         progress = model._current_progress_remaining
         clip_range = model.clip_range(progress)
         clip_range_vf = model.clip_range_vf(progress) if model.clip_range_vf is not None else None
         group = optimizer.param_groups[0]
         kl_limit = float("inf") if model.target_kl is None else 1.5 * model.target_kl
-        as_tensor = lambda values: torch.tensor(values, dtype=torch.float32, device=model.device)  # noqa: E731
-        hyper = as_tensor([group["lr"], *group["betas"], group["eps"], model.max_grad_norm, kl_limit])
-        coefficients = as_tensor([clip_range, clip_range_vf or 0.0, model.ent_coef, model.vf_coef])
+        hyper = float_tensor([group["lr"], *group["betas"], group["eps"], model.max_grad_norm, kl_limit], model.device)
+        coefficients = float_tensor([clip_range, clip_range_vf or 0.0, model.ent_coef, model.vf_coef], model.device)
         loss_module = PolicyLoss(policy, ppo_minibatch_loss)
         params = {f"policy.{name}": p.detach() for name, p in policy.named_parameters()}
         adam = _adam_state(optimizer, list(policy.parameters()))
