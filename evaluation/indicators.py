@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from covrl.rules.bounds import fewest_moves
+from covrl.rules.episode import PAPER_MAX_STEPS
 from covrl.rules.reward import COLLISION_PENALTY, COMPLETION_BONUS, COVER_REWARD, SAFE_MOVE_REWARD, STEP_PENALTY
 
 #: Cells a success covers after the start on the paper's 9 x 9 grid, by obstacle count: 80 on the
@@ -157,4 +158,4 @@ def checkpoint_success_bounds(settings: dict) -> SuccessBounds | None:
         return None
     if not isinstance(obstacles, int) or obstacles not in PAPER_TO_COVER:
         return None
-    return paper_success_bounds(training["ep_rew_mean"], training["ep_len_mean"], obstacles, env.get("max_steps") or 500)
+    return paper_success_bounds(training["ep_rew_mean"], training["ep_len_mean"], obstacles, env.get("max_steps") or PAPER_MAX_STEPS)

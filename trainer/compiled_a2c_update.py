@@ -39,6 +39,7 @@ from covrl.trainer.compiled_update import (
     compiled,
     float_tensor,
     give_up_compiling,
+    optimizer_state,
     policy_outputs,
 )
 
@@ -146,8 +147,8 @@ class CompiledA2CUpdate(CompiledUpdate):
         index = torch.as_tensor(order, device=model.device)
         batch = (observations[index], actions[index], advantages[index], returns[index])
         params = {f"policy.{name}": p.detach() for name, p in policy.named_parameters()}
-        arguments = (PolicyLoss(policy, a2c_loss), params, _rmsprop_state(optimizer, list(policy.parameters())), hyper,
-                     batch, coefficients, model.normalize_advantage)  # fmt: skip
+        rmsprop = optimizer_state(optimizer, list(policy.parameters()), ("square_avg",))
+        arguments = (PolicyLoss(policy, a2c_loss), params, rmsprop, hyper, batch, coefficients, model.normalize_advantage)
         global _ran
         try:
             stats = compiled(a2c_step)(*arguments).cpu().numpy()
@@ -164,13 +165,3 @@ class CompiledA2CUpdate(CompiledUpdate):
         model.logger.record("train/entropy_loss", float(stats[_ENTROPY_LOSS]))
         model.logger.record("train/policy_loss", float(stats[_POLICY_LOSS]))
         model.logger.record("train/value_loss", float(stats[_VALUE_LOSS]))
-
-
-def _rmsprop_state(optimizer: torch.optim.RMSprop, params: list[torch.Tensor]) -> tuple[list[torch.Tensor], ...]:
-    """``(steps, square_avgs)`` of RMSprop's state, created as RMSprop creates it when empty."""
-    for p in params:
-        state = optimizer.state[p]
-        if not state:  # torch.optim.RMSprop._init_group: a float32 step counter, a zero average
-            state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
-            state["square_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-    return tuple([optimizer.state[p][key] for p in params] for key in ("step", "square_avg"))

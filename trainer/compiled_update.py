@@ -288,7 +288,7 @@ class CompiledPPOUpdate(CompiledUpdate):
         coefficients = float_tensor([clip_range, clip_range_vf or 0.0, model.ent_coef, model.vf_coef], model.device)
         loss_module = PolicyLoss(policy, ppo_minibatch_loss)
         params = {f"policy.{name}": p.detach() for name, p in policy.named_parameters()}
-        adam = _adam_state(optimizer, list(policy.parameters()))
+        adam = optimizer_state(optimizer, list(policy.parameters()), ("exp_avg", "exp_avg_sq"))
         random_state = np.random.get_state()
         data = buffer_tensors(model.rollout_buffer, model.device)
         size = data[0].shape[0]
@@ -327,15 +327,21 @@ class CompiledPPOUpdate(CompiledUpdate):
         _log(model, table, table[epoch_start:, _APPROX_KL], loss, clip_range, clip_range_vf)
 
 
-def _adam_state(optimizer: torch.optim.Adam, params: list[torch.Tensor]) -> tuple[list[torch.Tensor], ...]:
-    """``(steps, exp_avgs, exp_avg_sqs)`` of Adam's state, created as Adam creates it when empty."""
+def optimizer_state(optimizer: torch.optim.Optimizer, params: list[torch.Tensor], moments: tuple[str, ...]) -> tuple[list[torch.Tensor], ...]:
+    """``(steps, *moments)`` of the optimizer's state, one list entry per parameter, created as
+    torch's Adam and RMSprop create them when empty (``_init_group``: a float32 step counter and
+    zero tensors shaped like the parameter).
+
+    :param moments: the state's tensors besides ``step``, e.g. ``("exp_avg", "exp_avg_sq")`` for Adam
+        or ``("square_avg",)`` for RMSprop.
+    """
     for p in params:
         state = optimizer.state[p]
-        if not state:  # torch.optim.Adam._init_group: a float32 step counter, zero moments
+        if not state:
             state["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
-            state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-            state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-    return tuple([optimizer.state[p][key] for p in params] for key in ("step", "exp_avg", "exp_avg_sq"))
+            for key in moments:
+                state[key] = torch.zeros_like(p, memory_format=torch.preserve_format)
+    return tuple([optimizer.state[p][key] for p in params] for key in ("step", *moments))
 
 
 def buffer_tensors(buffer: Any, device: torch.device) -> list[torch.Tensor]:
