@@ -13,8 +13,8 @@ than their share shows in one line::
     python -m experiments.missed_cells --scenarios scenarios/obstacles5-100.jsonl t0.jsonl t1.jsonl
 
 Prints one line per failed episode (file, layout, steps, how it ended, the cells left with their
-viewpoints), the layouts that failed in every file, how many cells the failures left, and the
-table of viewpoints.
+viewpoints), what ended them, the layouts that failed in every file, how many cells the failures
+left, and the table of viewpoints.
 """
 
 from __future__ import annotations
@@ -135,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"{len(found)} failed episodes of {episodes} in {len(args.trajectories)} file(s)")
+    ended = Counter(m.ended for m in found)
+    print("ended by: " + (", ".join(f"{how} {ended[how]}" for how in ("cap", "collision", "other") if ended[how]) or "none"))
     for m in found:
         cells = ", ".join(f"({x}, {y}): {v}" for (x, y), v in zip(m.cells, m.viewpoints))
         print(f"{m.source} layout {m.scenario}: {m.steps} steps, ended by {m.ended}; left {len(m.cells)}: {cells}")

@@ -67,7 +67,7 @@ def test_the_failures_of_a_real_evaluation_agree_with_its_recorded_coverage(tmp_
 
     assert main(["--scenarios", str(scenario_file), str(tmp_path / "t.jsonl"), str(tmp_path / "t.jsonl")]) == 0
     out = capsys.readouterr().out
-    assert out.startswith(f"{2 * len(failed)} failed episodes of 12 in 2 file(s)")
+    assert out.startswith(f"{2 * len(failed)} failed episodes of 12 in 2 file(s)\nended by: cap {2 * len(failed)}\n")
     assert f"layouts failed in every file: {', '.join(str(e.scenario) for e in failed)}" in out
     left = sorted(len(m.cells) for m in found)
     assert f"cells left by the failed episodes: {left[0]} in {2 * left.count(left[0])}" in out
