@@ -6,7 +6,7 @@ rules of PROTOCOL.md 7) and lists the coverable cells it never covered. For each
 counts its *viewpoints*: the reachable free cells whose 3 x 3 sensing window holds it, the only
 places from which the robot can cover it. A cell in a corner walled off by an obstacle has one
 or two; an open interior cell has nine. The same count over every coverable cell of the failed
-layouts is printed beside it, so a policy that misses the cells with few viewpoints more often
+episodes' layouts is printed beside it, so a policy that misses the cells with few viewpoints more often
 than their share shows in one line::
 
     covrl eval --model M --scenarios scenarios/obstacles5-100.jsonl --seed 0 --trajectories t0.jsonl
@@ -105,15 +105,16 @@ def failures(paths: list[Path], scenarios: list[Scenario]) -> tuple[list[Missed]
 
 
 def viewpoint_table(found: list[Missed], scenarios: list[Scenario]) -> list[str]:
-    """Markdown table: share of the missed cells and of all coverable cells of the failed layouts, by viewpoints."""
+    """Markdown table, by viewpoints: the share of the missed cells, and of all coverable cells of the
+    failed episodes' layouts (each layout counted once per failed episode)."""
     missed = Counter(v for m in found for v in m.viewpoints)
     every: Counter[int] = Counter()
-    for index in sorted({m.scenario for m in found}):
-        scenario = scenarios[index]
+    for m in found:  # a layout that failed in three files weighs three times on both sides
+        scenario = scenarios[m.scenario]
         views = viewpoint_counts(scenario)[coverable_mask(scenario.obstacle_grid(), scenario.start)]
         every.update(int(v) for v in views)
     total_missed, total_every = sum(missed.values()), sum(every.values())
-    lines = ["| viewpoints | missed cells | share | coverable cells of those layouts | share |", "|---|---|---|---|---|"]
+    lines = ["| viewpoints | missed cells | share | coverable cells of the failed episodes' layouts | share |", "|---|---|---|---|---|"]
     for views in sorted(set(missed) | set(every)):
         lines.append(
             f"| {views} | {missed[views]} | {100 * missed[views] / max(total_missed, 1):.1f}% "
