@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         cells = ", ".join(f"({x}, {y}): {v}" for (x, y), v in zip(m.cells, m.viewpoints))
         print(f"{m.source} layout {m.scenario}: {m.steps} steps, ended by {m.ended}; left {len(m.cells)}: {cells}")
     per_file = [{m.scenario for m in found if m.source == str(p)} for p in args.trajectories]
-    always = sorted(set.intersection(*per_file)) if per_file else []
+    always = sorted(set.intersection(*per_file))  # argparse gives at least one file
     print(f"layouts failed in every file: {', '.join(map(str, always)) or 'none'}")
     left = Counter(len(m.cells) for m in found)
     print("cells left by the failed episodes: " + (", ".join(f"{n} in {left[n]}" for n in sorted(left)) or "none"))
