@@ -31,6 +31,7 @@ from covrl.sim_server.in_process import InProcessClient
 from covrl.trainer.compiled_update import compiled_update_class, worth_compiling
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
 from covrl.trainer.overlap import overlapped_class
+from covrl.trainer.training_log import quiet_logger
 from covrl.trainer.vec_env import RemoteVecEnv
 
 #: The paper's Exp 1: steps, obstacles.
@@ -53,6 +54,7 @@ def train_exp1(client: Any, steps: int, overrides: list[str], compile_update: bo
     try:
         model = cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **model_kwargs(resolve_hyperparams("ppo", overrides=overrides)))
         model.compile_update = compile_update
+        model.set_logger(quiet_logger())
         timer = RolloutTimer()
         model.learn(total_timesteps=steps, callback=timer)
     finally:

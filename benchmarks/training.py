@@ -42,6 +42,7 @@ from covrl.trainer.eager_vec_env import EagerRemoteVecEnv
 from covrl.trainer.grouped_vec_env import split_groups
 from covrl.trainer.hyperparams import default_hyperparams
 from covrl.trainer.overlap import overlapped_class
+from covrl.trainer.training_log import quiet_logger
 from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.vec_env import RemoteVecEnv
 
@@ -107,6 +108,7 @@ def time_ppo(client: Any, n_envs: int, params: dict[str, Any], rollouts: int, gr
         env = split_groups(n_envs, groups, lambda share, offset: EagerRemoteVecEnv(share, client=client, obstacles=OBSTACLES, seed=offset))
     try:
         model = cls("MlpPolicy", env, seed=0, device="cpu", verbose=0, **params)
+        model.set_logger(quiet_logger())
         timer = RolloutTimer()
         model.learn(total_timesteps=rollouts * params["n_steps"] * n_envs, callback=timer)
         steps = model.num_timesteps

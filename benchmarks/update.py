@@ -33,6 +33,7 @@ from covrl.benchmarks.timing import median
 from covrl.sim_server.in_process import InProcessClient
 from covrl.trainer.compiled_update import compiled_update_class
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
+from covrl.trainer.training_log import quiet_logger
 from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.vec_env import RemoteVecEnv
 
@@ -68,6 +69,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     env = RemoteVecEnv(16, client=InProcessClient(), obstacles=5, seed=0)
     try:
         model = compiled_update_class(algorithm_class("ppo"))("MlpPolicy", env, seed=0, device="cpu", verbose=0, **model_kwargs(params))
+        model.set_logger(quiet_logger())
         model.learn(total_timesteps=16 * 128)  # fills the rollout buffer (and updates once)
     finally:
         env.close()
@@ -103,6 +105,7 @@ def _a2c_rows(quick: bool) -> list[dict[str, Any]]:
     env = RemoteVecEnv(1, client=InProcessClient(), obstacles=5, seed=0)
     try:
         model = compiled_update_class(algorithm_class("a2c"))("MlpPolicy", env, seed=0, device="cpu", verbose=0, **model_kwargs(params))
+        model.set_logger(quiet_logger())
         model.learn(total_timesteps=params["n_steps"])  # fills the rollout buffer (and updates once)
     finally:
         env.close()

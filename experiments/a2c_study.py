@@ -45,7 +45,6 @@ import numpy as np
 import torch
 from stable_baselines3 import A2C
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from covrl.agents.batch import PolicyAgent
@@ -56,6 +55,7 @@ from covrl.rules.scenarios import read_scenarios
 from covrl.sim_server.in_process import InProcessClient, InProcessSession
 from covrl.trainer.hyperparams import default_hyperparams, model_kwargs
 from covrl.trainer.remote_env import env_settings
+from covrl.trainer.training_log import quiet_logger
 from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.vec_env import RemoteVecEnv
 
@@ -252,7 +252,7 @@ def run_one(condition: Condition, seed: int, steps: int, save_dir: Path | None) 
     started = time.time()
     try:
         model = A2C("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **model_kwargs(params))
-        model.set_logger(configure(None, []))
+        model.set_logger(quiet_logger())
         stats, drift = TrainStats(), DriftTrace(max(steps // 20, 1))
         model.learn(total_timesteps=steps, callback=[stats, drift])
     finally:

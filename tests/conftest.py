@@ -49,6 +49,19 @@ EXIT_TIMEOUT = 15.0  # seconds a simulator may take to exit after SIGTERM
 REQUEST_TIMEOUT = 10.0
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Point SB3's default log folder (made by every ``learn`` without a logger) into one folder we remove."""
+    config._sb3_logdir = tempfile.TemporaryDirectory(prefix="covrl-tests-sb3-")
+    os.environ["SB3_LOGDIR"] = config._sb3_logdir.name
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Remove the folder of :func:`pytest_configure`."""
+    logdir = getattr(config, "_sb3_logdir", None)
+    if logdir is not None:
+        logdir.cleanup()
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0, read it, release it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:

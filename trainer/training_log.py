@@ -32,3 +32,15 @@ def training_logger(run_dir: str | Path, verbose: int = 1) -> Logger:
     if verbose >= 2:
         formats.append(HumanOutputFormat(sys.stdout))
     return Logger(str(run_dir / "tb"), formats)
+
+
+def quiet_logger() -> Logger:
+    """
+    An SB3 logger that writes nothing, for runs that keep no statistics (benchmarks, studies).
+
+    Without one, SB3's ``learn`` makes a logger of its own, and with it an empty ``SB3-<time>``
+    folder in the system's temporary directory on every call.
+
+    :return: a logger to pass to ``model.set_logger``.
+    """
+    return Logger(folder=None, output_formats=[])
