@@ -16,6 +16,10 @@ Helpers (import them with ``from conftest import ...``)
     :func:`free_port`, :func:`unique_id`, :func:`wait_for_simulator`, :func:`rpc`,
     :class:`RawClient` (a minimal protocol client built from raw Zenoh + ``protocol.codec``),
     :func:`covrl_in_process` (a ``covrl`` command run by this interpreter, for refusals).
+
+Hooks
+    ``SB3_LOGDIR`` points at one temporary folder for the whole run, removed at its end (SB3's
+    ``learn`` without a logger of its own makes a log folder there).
 """
 
 from __future__ import annotations
