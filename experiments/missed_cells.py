@@ -109,10 +109,10 @@ def viewpoint_table(found: list[Missed], scenarios: list[Scenario]) -> list[str]
     failed episodes' layouts (each layout counted once per failed episode)."""
     missed = Counter(v for m in found for v in m.viewpoints)
     every: Counter[int] = Counter()
-    for m in found:  # a layout that failed in three files weighs three times on both sides
-        scenario = scenarios[m.scenario]
+    for index, failed in Counter(m.scenario for m in found).items():  # a layout weighs once per failed episode
+        scenario = scenarios[index]
         views = viewpoint_counts(scenario)[coverable_mask(scenario.obstacle_grid(), scenario.start)]
-        every.update(int(v) for v in views)
+        every.update({int(v): n * failed for v, n in Counter(views.tolist()).items()})
     total_missed, total_every = sum(missed.values()), sum(every.values())
     lines = ["| viewpoints | missed cells | share | coverable cells of the failed episodes' layouts | share |", "|---|---|---|---|---|"]
     for views in sorted(set(missed) | set(every)):
