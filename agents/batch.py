@@ -160,10 +160,21 @@ class PolicyAgent(Agent):
     :param deterministic: take the most likely action instead of sampling.
     :param seed: seed of torch's generator at the start of each session, so that sampled actions
         repeat from run to run (``None``: not seeded).
+    :param avoid_revisits: choose moves with :class:`~covrl.agents.revisits.RevisitAvoidance` (the
+        most likely move among those that lead where the robot has been least often; deterministic)
+        instead of ``model.predict``. Needs a feed-forward policy over 4 moves whose observation is
+        the paper's or one computed agent-side.
+    :raises ValueError: when ``avoid_revisits`` is asked of a policy it does not fit.
     """
 
     def __init__(
-        self, model: Any, env_settings: dict[str, Any], name: str, deterministic: bool = False, seed: int | None = 0
+        self,
+        model: Any,
+        env_settings: dict[str, Any],
+        name: str,
+        deterministic: bool = False,
+        seed: int | None = 0,
+        avoid_revisits: bool = False,
     ) -> None:
         from covrl.agents.memory import AGENT_SIDE_OBSERVATIONS
 
@@ -180,6 +191,10 @@ class PolicyAgent(Agent):
         self.seed = seed
         self._recurrent = "episode_start" in _parameters(model.predict)
         self._masked = "action_masks" in _parameters(model.predict)  # sb3-contrib's MaskablePPO
+        self.avoid_revisits = avoid_revisits
+        if avoid_revisits:
+            _check_revisit_policy(model, self.policy_observation, self._agent_side)
+        self._revisits: Any = None  # a agents.revisits.RevisitAvoidance of the session's robots, when avoiding revisits
         self._state: Any = None
         self._starts = np.zeros(0, dtype=bool)
         self.memory: Any = None  # a agents.memory.RobotMemory of the session's robots, when agent-side
@@ -230,6 +245,10 @@ class PolicyAgent(Agent):
 
             width, height = int(settings.get("width", 9)), int(settings.get("height", 9))
             self.memory = RobotMemory(num_envs, width, height, str(settings.get("initial_coverage", "start")))
+        if self.avoid_revisits:
+            from covrl.agents.revisits import RevisitAvoidance
+
+            self._revisits = RevisitAvoidance(num_envs)
         self._fresh = np.zeros(num_envs, dtype=bool)
         self._retired = np.zeros(num_envs, dtype=bool)
         self._last = np.zeros(num_envs, dtype=np.int64)
@@ -241,9 +260,12 @@ class PolicyAgent(Agent):
             self.memory.reset(obs, index)
             self._fresh[index] = True
             self._retired[index] = False
+        if self._revisits is not None:
+            self._revisits.reset(index)
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        """Record the last step in the robots' memories (episodes that just began already are), then ``model.predict`` on the batch."""
+        """Record the last step in the robots' memories (episodes that just began already are), then
+        ``model.predict`` on the batch, or, when avoiding revisits, the policy's logits and the revisit rule."""
         kwargs: dict[str, Any] = {"deterministic": self.deterministic}
         if self.memory is not None:
             # Retired robots keep the memory of their last counted episode: their moves do not count.
@@ -256,7 +278,9 @@ class PolicyAgent(Agent):
                 kwargs["action_masks"] = self.memory.action_mask()
         elif self._masked and "action_mask" in info:
             kwargs["action_masks"] = np.array(info["action_mask"], dtype=bool)  # decoded arrays are read-only
-        if self._recurrent:
+        if self._revisits is not None:
+            actions = self._revisits.choose(self.memory, _action_logits(self.model, obs))
+        elif self._recurrent:
             actions, self._state = self.model.predict(obs, state=self._state, episode_start=self._starts, **kwargs)
         else:
             actions, _ = self.model.predict(obs, **kwargs)
@@ -268,6 +292,34 @@ class PolicyAgent(Agent):
         """Environments ``index`` play nothing that counts: their memories are no longer updated."""
         if self.memory is not None:
             self._retired[index] = True
+
+
+def _check_revisit_policy(model: Any, observation: str, agent_side: bool) -> None:
+    """Refuse, naming why, a policy that :class:`~covrl.agents.revisits.RevisitAvoidance` cannot drive."""
+    import gymnasium as gym
+
+    if not agent_side:
+        raise ValueError(
+            f"avoiding revisits needs the robot's memory, kept agent-side for the paper, egocentric and local "
+            f"observations; this policy observes {observation!r}: evaluate it without --avoid-revisits"
+        )
+    distribution = getattr(getattr(model, "policy", None), "get_distribution", None)
+    if getattr(model, "action_space", None) != gym.spaces.Discrete(4) or distribution is None:
+        raise ValueError(
+            f"avoiding revisits needs an SB3 policy over the 4 moves, got {type(model).__name__} acting in "
+            f"{getattr(model, 'action_space', None)}: evaluate it without --avoid-revisits"
+        )
+    if "lstm_states" in _parameters(distribution):  # sb3-contrib's RecurrentPPO
+        raise ValueError("avoiding revisits needs a feed-forward policy; this one is recurrent: evaluate it without --avoid-revisits")
+
+
+def _action_logits(model: Any, obs: np.ndarray) -> np.ndarray:
+    """The policy's logits of the 4 moves for each observation, ``(k, 4)``."""
+    import torch
+
+    tensor, _ = model.policy.obs_to_tensor(obs)
+    with torch.no_grad():
+        return model.policy.get_distribution(tensor).distribution.logits.cpu().numpy()
 
 
 def _parameters(function: Callable) -> tuple[str, ...]:

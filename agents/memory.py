@@ -115,6 +115,26 @@ class RobotMemory:
         """Moves not known to hit an obstacle, ``(k, 4)`` bool: the protocol's ``action_mask``."""
         return self.rays[self._index(index)][:, _RAY_OF_ACTION] == 0
 
+    def move_outcomes(self, index: np.ndarray | Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """What each of the four moves would lead to for robots ``index`` (all when None), by the memory's reckoning.
+
+        A move off the grid stays put; a move into an obstacle is not told apart (mask it with
+        :meth:`action_mask`). Cells not known to be obstacles count as free, as the planners assume,
+        so a count may be one or two too high where the move's window holds an obstacle no ray has met.
+
+        :return: the cells ``(k, 4, 2)`` the moves land on, ``(x, y)``, and the covered counts ``(k, 4)`` after them.
+        """
+        index = self._index(index)
+        here = self.position[index, None, :]  # (k, 1, 2)
+        target = here + _MOVES[None]
+        on_grid = (target[..., 0] >= 0) & (target[..., 0] < self.width) & (target[..., 1] >= 0) & (target[..., 1] < self.height)
+        landing = np.where(on_grid[..., None], target, here)
+        ys = landing[..., 1, None] + _WINDOW  # (k, 4, 3): padded rows of each landing's window
+        xs = landing[..., 0, None] + _WINDOW
+        env = index[:, None, None, None]
+        fresh = ~self._covered[env, ys[..., :, None], xs[..., None, :]] & ~self._obstacles[env, ys[..., :, None], xs[..., None, :]]
+        return landing, self.covered_count(index)[:, None] + fresh.sum(axis=(2, 3))
+
     def observation_space(self, observation: str = "egocentric") -> gym.spaces.Box:
         """The gymnasium space of the ``egocentric``, ``local`` (the same on every grid) or ``paper`` observation on this grid."""
         if observation == "local":

@@ -56,6 +56,10 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     parser.add_argument("--csv", metavar="OUT", help="write one CSV row per episode")
     parser.add_argument("--trajectories", metavar="OUT", help="write one JSON line per episode (positions and actions)")
     parser.add_argument("--deterministic", action="store_true", help="policies take their most likely action instead of sampling")
+    parser.add_argument("--avoid-revisits", action="store_true",
+                        help="policies take their most likely move among those that lead where the robot has been least "
+                        "often (cell and covered count, from its memory; never a move its rays show blocked): a rule on "
+                        "top of the policy, deterministic")  # fmt: skip
     parser.add_argument("--num-envs", type=int, default=64, metavar="N", help="the most scenarios played at once (default %(default)s; fewer when the simulator refuses that many on a large grid)")
     parser.add_argument("--max-steps", type=int, metavar="N", help="episode cap (default: the grid's, 500 steps per 81 cells rounded up: the paper's 500 on 9 x 9)")
     parser.add_argument("--initial-coverage", choices=("start", "window"), default="start", help="coverage at reset for built-in agents (default %(default)s, the paper's); policies use their training setting")
@@ -133,13 +137,14 @@ def _usage(message: str) -> int:
 
 def _build_agent(kind: str, value: str, args: argparse.Namespace, seed: int) -> Agent:
     """The agent of one ``--model`` or ``--agent``, drawing with ``seed``; its label names the seed under ``--repeat``."""
-    name = value if args.repeat == 1 else f"{value} {_SEED_TAG.format(seed)}"
+    label = f"{value} (avoiding revisits)" if kind == "model" and args.avoid_revisits else value
+    name = label if args.repeat == 1 else f"{label} {_SEED_TAG.format(seed)}"
     if kind == "agent":
         agent = make_agent(value, seed=seed)
         agent.initial_coverage = args.initial_coverage
         agent.name = name
         return agent
-    return load_model_agent(value, deterministic=args.deterministic, name=name, seed=seed)
+    return load_model_agent(value, deterministic=args.deterministic, name=name, seed=seed, avoid_revisits=args.avoid_revisits)
 
 
 #: How a row label names its seed under ``--repeat``, and the pattern that takes it off again.
@@ -164,13 +169,14 @@ def format_repeats(summaries: Sequence[Summary]) -> str:
 
 
 def load_model_agent(
-    path: str | Path, deterministic: bool = False, name: str | None = None, seed: int | None = 0
+    path: str | Path, deterministic: bool = False, name: str | None = None, seed: int | None = 0, avoid_revisits: bool = False
 ) -> PolicyAgent:
     """A trained policy from a ``covrl train`` checkpoint, with the environment settings it carries.
 
     :param seed: seed of the sampled actions (see :class:`~covrl.agents.batch.PolicyAgent`).
+    :param avoid_revisits: choose moves by the revisit rule (:mod:`covrl.agents.revisits`).
 
-    :raises ValueError: when there is no checkpoint at ``path``.
+    :raises ValueError: when there is no checkpoint at ``path``, or the rule does not fit the policy.
     """
     path = Path(path)
     if not path.is_file():
@@ -178,7 +184,9 @@ def load_model_agent(
     from covrl.agents.checkpoints import load_policy
 
     model, settings = load_policy(path, device="cpu")
-    return PolicyAgent(model, settings.get("env", {}), name=name or str(path), deterministic=deterministic, seed=seed)
+    return PolicyAgent(
+        model, settings.get("env", {}), name=name or str(path), deterministic=deterministic, seed=seed, avoid_revisits=avoid_revisits
+    )
 
 
 @dataclass

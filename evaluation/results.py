@@ -1,7 +1,8 @@
 """``covrl results``: RESULTS.md, regenerated from the shipped models and the scenario sets.
 
 For each of the repository's scenario sets (the paper's three evaluations) it evaluates every
-model under ``models/`` (sampling actions, and taking the most likely one), the random agent and
+model under ``models/`` (sampling actions, taking the most likely one, and the most likely one that
+does not lead back where the robot has been: :mod:`covrl.agents.revisits`), the random agent and
 the classical ``rollout`` planner through a local simulator process. RESULTS.md then gives the
 paper's Tables 3 to 7 row by row, each beside covrl's model of the same algorithm, setting and
 step count, with the training time it took here, and beside Tables 3 and 5 the training curves
@@ -31,6 +32,14 @@ from covrl.evaluation.report import format_markdown
 from covrl.rules.episode import episode_cap
 from covrl.rules.files import write_atomic
 from covrl.rules.scenarios import read_scenarios
+
+
+#: How every model plays every set, one row each: the row label's suffix and the agent's options.
+MODES: dict[str, dict[str, bool]] = {
+    "sampled": {"deterministic": False},
+    "most likely action": {"deterministic": True},
+    "avoiding revisits": {"avoid_revisits": True},
+}
 
 
 @dataclass(frozen=True)
@@ -160,7 +169,7 @@ def _set_section(
     file: str, title: str, baselines: tuple[str, ...], models: list[ModelInfo], scenarios_dir: Path, out: Path,
     figures: Path, num_envs: int, cache: EvaluationCache | None = None, strip: bool = False,
 ) -> tuple[str, dict[str, Summary]]:
-    """Evaluate the ``baselines`` and every model (sampled, and most likely action) on one set.
+    """Evaluate the ``baselines`` and every model (in each of the :data:`MODES`) on one set.
 
     :param cache: where finished evaluations are looked up first and stored after (None: evaluate all).
     :param strip: show the typical episode as a PNG strip of snapshots (for long episodes on large
@@ -174,10 +183,10 @@ def _set_section(
     agents = [_Planned(name, lambda name=name: make_agent(name), {"agent": name, "seed": 0}) for name in baselines]
     for model in models:
         digest = file_digest(model.path)
-        for deterministic, mode in ((False, "sampled"), (True, "most likely action")):
+        for mode, options in MODES.items():
             label = f"{model.name} ({mode})"
-            build = lambda path=model.path, d=deterministic, label=label: load_model_agent(path, deterministic=d, name=label)  # noqa: E731
-            agents.append(_Planned(label, build, {"model": digest, "deterministic": deterministic, "seed": 0}))
+            build = lambda path=model.path, options=options, label=label: load_model_agent(path, name=label, **options)  # noqa: E731
+            agents.append(_Planned(label, build, {"model": digest, "seed": 0, **options}))
     evaluations, cached = _evaluate(agents, scenarios, scenarios_dir / file, num_envs, cache)
     by_agent, best = {}, None
     for evaluation in evaluations:

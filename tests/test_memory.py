@@ -18,6 +18,7 @@ from covrl.agents.memory import RobotMemory
 from covrl.agents.planners import FrontierPlanner
 from covrl.agents.robot_map import RobotMap
 from covrl.rules.observation import egocentric_memory
+from covrl.rules.scenarios import random_layout
 from covrl.sim_server.in_process import InProcessClient, InProcessSession
 from covrl.trainer import RemoteCoverageEnv, RemoteVecEnv
 from covrl.trainer.memory import RobotMemoryEnv, simulator_settings
@@ -124,6 +125,36 @@ def test_a_collision_and_a_move_off_the_grid_both_stay_but_only_the_collision_co
         assert memory.step([action], reply["obs"]).tolist() == [collides]
         assert memory.covered_count().tolist() == reply["info"]["covered"].tolist() == [1 if collides else 3]
         assert memory.seen_obstacles[0, 1, 0] and memory.seen_obstacles.sum() == 1
+
+
+def test_move_outcomes_say_where_each_safe_move_lands_and_how_many_cells_are_covered_then():
+    # Random safe moves (off the grid included) on random layouts whose obstacles the test knows:
+    # the landing cell is always the robot's next cell, and the count is the simulator's but for
+    # the obstacles of the landing's window that no ray had met before the move (counted as free).
+    width, height, n = 12, 10, 8
+    rng = np.random.default_rng(3)
+    layouts = [random_layout(rng, width, height, 12, completable=True) for _ in range(n)]
+    truth = np.zeros((n, height + 2, width + 2), dtype=bool)  # padded by one cell, as the windows are
+    for i, layout in enumerate(layouts):
+        for x, y in layout.obstacles:
+            truth[i, y + 1, x + 1] = True
+    session = InProcessSession(scenarios=[s.to_dict() for s in layouts], num_envs=n, autoreset=False, max_steps=100)
+    memory = RobotMemory(n, width, height)
+    memory.reset(session.reset()["obs"])
+    k, hidden_seen = np.arange(n), 0
+    for _ in range(30):
+        landing, counts = memory.move_outcomes()
+        actions = _actions(rng, memory.action_mask(), blind=0.0)
+        unseen = truth.copy()
+        unseen[:, 1:-1, 1:-1] &= ~memory.seen_obstacles
+        x, y = landing[k, actions, 0], landing[k, actions, 1]
+        hidden = np.array([unseen[i, y[i]:y[i] + 3, x[i]:x[i] + 3].sum() for i in range(n)])
+        reply = session.step(actions)
+        assert not memory.step(actions, reply["obs"]).any()
+        assert (memory.position == landing[k, actions]).all()
+        assert (counts[k, actions] - hidden == reply["info"]["covered"]).all()
+        hidden_seen += int(hidden.sum())
+    assert hidden_seen > 0  # the case of an obstacle met only on arrival did occur
 
 
 def test_simulator_settings_ask_for_the_paper_observation_where_the_memory_builds_it():

@@ -37,6 +37,8 @@ def test_results_tables_for_every_set(tmp_path):
     assert "evaluations taken from the cache of earlier runs" in second
     assert _untimed(second) == _untimed(text)
     _beyond_checks(text, beyond)
+    for mode in ("sampled", "most likely action", "avoiding revisits"):  # every model in every mode, on every set
+        assert text.count(f"| paper-ppo-500k ({mode}) |") == len(TABLE_SETS), mode
     for table, (file, title) in TABLE_SETS.items():
         assert f"### {title} (`scenarios/{file}`)" in text
     for title in TRAINING_TITLES.values():
