@@ -3,7 +3,7 @@
 A policy that takes its most likely move is a fixed map from observations to moves, so once its
 robot comes back to a state it has been in, with nothing new covered on the way, it makes the
 same moves again and loops until the step cap (covrl's PPO policies on the paper's observation:
-25-36% success on five obstacles that way). Sampling the moves breaks the loops, but at a cost in
+25-41% success on five obstacles that way). Sampling the moves breaks the loops, but at a cost in
 steps and, where a pocket is left, in success. :class:`RevisitAvoidance` breaks them directly,
 from the robot's own memory (:class:`~covrl.agents.memory.RobotMemory`, kept agent-side from the
 paper's observation):
@@ -43,10 +43,6 @@ class RevisitAvoidance:
         """New episodes in environments ``index``: forget their robots' visits."""
         for i in np.asarray(index, dtype=np.int64).reshape(-1):
             self._visits[i].clear()
-
-    def visits(self, env: int, cell: tuple[int, int], covered: int) -> int:
-        """How many times robot ``env`` has been in ``cell`` with ``covered`` cells covered, this episode."""
-        return self._visits[env].get((int(cell[0]), int(cell[1]), int(covered)), 0)
 
     def choose(self, memory: RobotMemory, scores: np.ndarray) -> np.ndarray:
         """Count every robot's current state as visited, then choose its move.
