@@ -127,8 +127,7 @@ class RobotMemory:
         index = self._index(index)
         here = self.position[index, None, :]  # (k, 1, 2)
         target = here + _MOVES[None]
-        on_grid = (target[..., 0] >= 0) & (target[..., 0] < self.width) & (target[..., 1] >= 0) & (target[..., 1] < self.height)
-        landing = np.where(on_grid[..., None], target, here)
+        landing = np.where(self._on_grid(target)[..., None], target, here)
         ys = landing[..., 1, None] + _WINDOW  # (k, 4, 3): padded rows of each landing's window
         xs = landing[..., 0, None] + _WINDOW
         env = index[:, None, None, None]
@@ -173,8 +172,7 @@ class RobotMemory:
             raise ValueError(f"expected {len(index)} actions in 0..{len(MOVES) - 1}, got {actions.tolist()}")
         old = self.position[index]
         target = old + _MOVES[actions]
-        on_grid = (target[:, 0] >= 0) & (target[:, 0] < self.width) & (target[:, 1] >= 0) & (target[:, 1] < self.height)
-        collided = on_grid & (position == old).all(axis=1)
+        collided = self._on_grid(target) & (position == old).all(axis=1)
         safe = ~collided
         moved = index[safe]
         self.position[moved] = position[safe]
@@ -208,6 +206,11 @@ class RobotMemory:
 
     def _index(self, index: np.ndarray | Sequence[int] | None) -> np.ndarray:
         return self._all if index is None else np.asarray(index, dtype=np.int64).reshape(-1)
+
+    def _on_grid(self, cells: np.ndarray) -> np.ndarray:
+        """Which ``(..., 2)`` cells ``(x, y)`` lie on the grid, ``(...)`` bool."""
+        x, y = cells[..., 0], cells[..., 1]
+        return (x >= 0) & (x < self.width) & (y >= 0) & (y < self.height)
 
     def _read(self, obs: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cells ``(k, 2)``, rays ``(k, 8)`` and covered counts ``(k,)`` of ``k`` paper observations."""

@@ -57,12 +57,12 @@ class RevisitAvoidance:
             raise ValueError(f"expected scores of shape ({len(self._visits)}, 4), one per move, got {scores.shape}")
         landing, after = memory.move_outcomes()
         allowed = memory.action_mask()
-        counts = memory.covered_count()
+        cells, after, counts = landing.tolist(), after.tolist(), memory.covered_count().tolist()
+        positions = memory.position.tolist()
         chosen = np.zeros(len(self._visits), dtype=np.int64)
         for i, visits in enumerate(self._visits):
-            here = (int(memory.position[i, 0]), int(memory.position[i, 1]), int(counts[i]))
+            here = (*positions[i], counts[i])
             visits[here] = visits.get(here, 0) + 1
-            moves = np.flatnonzero(allowed[i]) if allowed[i].any() else np.arange(4)
-            keys = [(visits.get((int(landing[i, a, 0]), int(landing[i, a, 1]), int(after[i, a])), 0), -scores[i, a], a) for a in moves]
-            chosen[i] = min(keys)[2]
+            moves = np.flatnonzero(allowed[i]) if allowed[i].any() else range(4)
+            chosen[i] = min((visits.get((*cells[i][a], after[i][a]), 0), -scores[i, a], a) for a in moves)[2]
         return chosen
