@@ -112,29 +112,34 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
     classical planners.
 
     :param cache: evaluations already made with the same agents, scenario files and code are
-        taken from it, and the others are added to it (:mod:`covrl.evaluation.cache`); None: evaluate all.
+        taken from it, and the others are added to it (:mod:`covrl.evaluation.cache`), each as soon as
+        it is finished, so that an interrupted run loses only the agent it was playing; None: evaluate all.
     :return: the path written.
     """
     from covrl.agents.memory import SIZE_FREE_OBSERVATIONS
     from covrl.agents.torch_settings import configure_torch
+    from covrl.protocol.local import LocalSimulator
 
     configure_torch()  # one thread, as in training: the simulator process needs the other core
     models = [ModelInfo.read(path) for path in sorted(models_dir.glob("*.zip"))]
     started = time.time()
     summaries: dict[str, dict[str, Summary]] = {}  # set file -> agent label -> summary
     full_sections = []
-    for table, (file, title) in TABLE_SETS.items():
-        section, summaries[file] = _set_section(file, title.split(": ", 1)[1], PAPER_BASELINES, models,
-                                                scenarios_dir, out, figures, num_envs, cache)  # fmt: skip
-        full_sections.append(section)
-    size_free = [m for m in models if m.observation in SIZE_FREE_OBSERVATIONS]
-    beyond: dict[str, dict[str, Summary]] = {}
-    beyond_sections = []
-    for file, title in BEYOND_SETS.items():
-        if (scenarios_dir / file).is_file():
-            section, beyond[file] = _set_section(file, title, BEYOND_BASELINES, size_free, scenarios_dir, out, figures,
-                                                 num_envs, cache, strip=True)  # fmt: skip
-            beyond_sections.append(section)
+    # One simulator process for the whole run; every agent gets its own session on it.
+    with LocalSimulator(extra_args=["--max-envs", str(max(num_envs, 1))]) as sim:
+        run = _Run(sim.endpoint, sim.sim_id, num_envs, cache)
+        for table, (file, title) in TABLE_SETS.items():
+            section, summaries[file] = _set_section(file, title.split(": ", 1)[1], PAPER_BASELINES, models,
+                                                    scenarios_dir, out, figures, run)  # fmt: skip
+            full_sections.append(section)
+        size_free = [m for m in models if m.observation in SIZE_FREE_OBSERVATIONS]
+        beyond: dict[str, dict[str, Summary]] = {}
+        beyond_sections = []
+        for file, title in BEYOND_SETS.items():
+            if (scenarios_dir / file).is_file():
+                section, beyond[file] = _set_section(file, title, BEYOND_BASELINES, size_free, scenarios_dir, out,
+                                                     figures, run, strip=True)  # fmt: skip
+                beyond_sections.append(section)
 
     header = [
         "# Results",
@@ -167,11 +172,11 @@ def write_results(models_dir: Path, scenarios_dir: Path, out: Path, figures: Pat
 
 def _set_section(
     file: str, title: str, baselines: tuple[str, ...], models: list[ModelInfo], scenarios_dir: Path, out: Path,
-    figures: Path, num_envs: int, cache: EvaluationCache | None = None, strip: bool = False,
+    figures: Path, run: "_Run", strip: bool = False,
 ) -> tuple[str, dict[str, Summary]]:
     """Evaluate the ``baselines`` and every model (in each of the :data:`MODES`) on one set.
 
-    :param cache: where finished evaluations are looked up first and stored after (None: evaluate all).
+    :param run: the simulator, the number of environments and the cache of the evaluations.
     :param strip: show the typical episode as a PNG strip of snapshots (for long episodes on large
         grids, whose GIF would weigh megabytes) instead of a GIF of every step.
     :return: the set's Markdown section (its table, and a GIF or strip of the best learned agent's
@@ -187,7 +192,7 @@ def _set_section(
             label = f"{model.name} ({mode})"
             build = lambda path=model.path, options=options, label=label: load_model_agent(path, name=label, **options)  # noqa: E731
             agents.append(_Planned(label, build, {"model": digest, "seed": 0, **options}))
-    evaluations, cached = _evaluate(agents, scenarios, scenarios_dir / file, num_envs, cache)
+    evaluations, cached = run.evaluate(agents, scenarios, scenarios_dir / file)
     by_agent, best = {}, None
     for evaluation in evaluations:
         metrics = [episode_metrics(e, scenarios[e.scenario]) for e in evaluation.episodes]
@@ -219,21 +224,36 @@ class _Planned:
     identity: dict
 
 
-def _evaluate(agents: list[_Planned], scenarios: list, scenarios_file: Path, num_envs: int,
-              cache: EvaluationCache | None) -> tuple[list[Evaluation], int]:
-    """Each agent's evaluation, in order, from ``cache`` where it holds one, else run (and stored in it).
+@dataclass
+class _Run:
+    """Where a ``covrl results`` run evaluates: one simulator, ``num_envs`` environments per
+    session, and the cache (None: evaluate everything, store nothing)."""
 
-    :return: the evaluations and how many came from the cache.
-    """
-    keys = [cache.key({"label": a.label, **a.identity}, scenarios_file, num_envs) if cache else None for a in agents]
-    found = [cache.get(key) if cache else None for key in keys]
-    todo = [i for i, evaluation in enumerate(found) if evaluation is None]
-    if todo:
-        for i, evaluation in zip(todo, run_agents([agents[i].build() for i in todo], scenarios, num_envs=num_envs)):
-            found[i] = evaluation
+    connect: str
+    sim_id: str
+    num_envs: int
+    cache: EvaluationCache | None
+
+    def evaluate(self, agents: list[_Planned], scenarios: list, scenarios_file: Path) -> tuple[list[Evaluation], int]:
+        """Each agent's evaluation, in order, from the cache where it holds one, else run.
+
+        Each one is stored as soon as it is finished, so an interrupted run loses at most the
+        agent it was playing, and a progress line per agent goes to stderr.
+
+        :return: the evaluations and how many came from the cache.
+        """
+        cache = self.cache
+        keys = [cache.key({"label": a.label, **a.identity}, scenarios_file, self.num_envs) if cache else None for a in agents]
+        found = [cache.get(key) if cache else None for key in keys]
+        todo = [i for i, evaluation in enumerate(found) if evaluation is None]
+        for n, i in enumerate(todo, 1):
+            started = time.time()
+            (found[i],) = run_agents([agents[i].build()], scenarios, [self.connect], self.sim_id, num_envs=self.num_envs)
             if cache is not None:
-                cache.put(keys[i], evaluation)
-    return found, len(agents) - len(todo)  # type: ignore[return-value]
+                cache.put(keys[i], found[i])
+            print(f"{scenarios_file.name}: {agents[i].label} evaluated in {time.time() - started:.0f} s "
+                  f"({n} of {len(todo)} to run)", file=sys.stderr)  # fmt: skip
+        return found, len(agents) - len(todo)  # type: ignore[return-value]
 
 
 def _cached(cache: EvaluationCache | None) -> str:

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 
 from covrl.rules.scenarios import read_scenarios, write_scenarios
 from covrl.evaluation.paper import TABLE_SETS, TRAINING_TITLES
@@ -66,6 +68,43 @@ def test_results_tables_for_every_set(tmp_path):
     assert training["A2C 500k"][1:3] == ["-7.31 / 149.37", "none (impossible)"]
     assert re.fullmatch(r"\d+\.\d-\d+\.\d%", training["PPO 500k"][4]), training["PPO 500k"]
 
+
+def test_interrupted_results_keep_what_was_finished(tmp_path):
+    # Each evaluation is stored as soon as it is done: a run stopped after the first one leaves it
+    # in the cache, readable, and the next run takes it from there and finishes the document.
+    scenarios = tmp_path / "scenarios"
+    scenarios.mkdir()
+    for file, _ in TABLE_SETS.values():
+        write_scenarios(scenarios / file, read_scenarios(REPO_ROOT / "scenarios" / file)[:2])
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(REPO_ROOT / "models" / "paper-ppo-500k.zip", models / "paper-ppo-500k.zip")
+    cache = tmp_path / "cache"
+    command = [sys.executable, "-m", "covrl", "results", "--models", str(models), "--scenarios", str(scenarios),
+               "--out", str(tmp_path / "RESULTS.md"), "--figures", str(tmp_path / "figures"), "--cache", str(cache)]  # fmt: skip
+    first = subprocess.Popen(command, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(cache.glob("*.json.gz")) and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert list(cache.glob("*.json.gz")), "no evaluation was stored before the run ended or two minutes passed"
+        first.send_signal(signal.SIGINT)
+        _, stderr = first.communicate(timeout=60)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    assert not (tmp_path / "RESULTS.md").exists(), "the interrupted run wrote its document anyway"
+    stored = len(list(cache.glob("*.json.gz")))
+    sets = len(TABLE_SETS)
+    assert 1 <= stored < sets * 5, stderr  # 2 baselines and 3 modes of the model per set
+    again = _results(models, scenarios, tmp_path / "RESULTS.md", tmp_path)
+    assert again.stderr.count(" evaluated in ") == sets * 5 - stored  # a progress line per agent run
+    counts = [int(cached) for _, cached in re.findall(r"x (\d+) agents done \((\d+) from the cache\)", again.stderr)]
+    assert len(counts) == sets and sum(counts) == stored, again.stderr
+    assert "unreadable cache file" not in again.stderr
+    text = (tmp_path / "RESULTS.md").read_text()
+    assert text.count("| paper-ppo-500k (avoiding revisits) |") == sets
 
 def _results(models, scenarios, out, tmp_path) -> subprocess.CompletedProcess:
     done = subprocess.run(
