@@ -70,7 +70,7 @@ def test_results_tables_for_every_set(tmp_path):
 
 
 def test_interrupted_results_keep_what_was_finished(tmp_path):
-    # Each evaluation is stored as soon as it is done: a run stopped after the first one leaves it
+    # Each evaluation is stored as soon as it is done: a run killed after the first one leaves it
     # in the cache, readable, and the next run takes it from there and finishes the document.
     scenarios = tmp_path / "scenarios"
     scenarios.mkdir()
@@ -88,7 +88,7 @@ def test_interrupted_results_keep_what_was_finished(tmp_path):
         while not list(cache.glob("*.json.gz")) and first.poll() is None and time.monotonic() < deadline:
             time.sleep(0.05)
         assert list(cache.glob("*.json.gz")), "no evaluation was stored before the run ended or two minutes passed"
-        first.send_signal(signal.SIGINT)
+        first.send_signal(signal.SIGTERM)  # no handler: the process ends at once, mid-evaluation
         _, stderr = first.communicate(timeout=60)
     finally:
         if first.poll() is None:
