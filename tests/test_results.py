@@ -80,9 +80,8 @@ def test_interrupted_results_keep_what_was_finished(tmp_path):
     models.mkdir()
     shutil.copy(REPO_ROOT / "models" / "paper-ppo-500k.zip", models / "paper-ppo-500k.zip")
     cache = tmp_path / "cache"
-    command = [sys.executable, "-m", "covrl", "results", "--models", str(models), "--scenarios", str(scenarios),
-               "--out", str(tmp_path / "RESULTS.md"), "--figures", str(tmp_path / "figures"), "--cache", str(cache)]  # fmt: skip
-    first = subprocess.Popen(command, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(_command(models, scenarios, tmp_path / "RESULTS.md", tmp_path), cwd=REPO_ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     try:
         deadline = time.monotonic() + 120
         while not list(cache.glob("*.json.gz")) and first.poll() is None and time.monotonic() < deadline:
@@ -106,12 +105,15 @@ def test_interrupted_results_keep_what_was_finished(tmp_path):
     text = (tmp_path / "RESULTS.md").read_text()
     assert text.count("| paper-ppo-500k (avoiding revisits) |") == sets
 
+
+def _command(models, scenarios, out, tmp_path) -> list[str]:
+    """``covrl results`` on these folders, with its figures and cache under ``tmp_path``."""
+    return [sys.executable, "-m", "covrl", "results", "--models", str(models), "--scenarios", str(scenarios),
+            "--out", str(out), "--figures", str(tmp_path / "figures"), "--cache", str(tmp_path / "cache")]  # fmt: skip
+
+
 def _results(models, scenarios, out, tmp_path) -> subprocess.CompletedProcess:
-    done = subprocess.run(
-        [sys.executable, "-m", "covrl", "results", "--models", str(models), "--scenarios", str(scenarios),
-         "--out", str(out), "--figures", str(tmp_path / "figures"), "--cache", str(tmp_path / "cache")],
-        capture_output=True, text=True, timeout=240, cwd=REPO_ROOT,
-    )  # fmt: skip
+    done = subprocess.run(_command(models, scenarios, out, tmp_path), capture_output=True, text=True, timeout=240, cwd=REPO_ROOT)
     assert done.returncode == 0, done.stderr
     return done
 
