@@ -265,7 +265,7 @@ def test_covrl_train_connects_to_several_endpoints_in_one_session_and_trains_ove
 
 def test_grid_size_options_and_environment_settings_given_as_hyperparameters(tmp_path, capsys):
     from covrl.cli import build_parser
-    from covrl.trainer.train import UsageError
+    from covrl.trainer.errors import UsageError
 
     parser = build_parser()
     args = parser.parse_args(["train", "--algo", "ppo", "--width", "12", "--height", "5", "--connect", "tcp/a:1", "--connect", "tcp/b:2"])

@@ -262,7 +262,7 @@ def _exit_code(command: str, run: Callable[[], object]) -> int:
     from covrl.protocol.errors import ProtocolError
     from covrl.trainer.hyperparams import HyperparamError
     from covrl.protocol.local import SimulatorStartError
-    from covrl.trainer.train import TrainingStopped, UsageError
+    from covrl.trainer.errors import TrainingStopped, UsageError
 
     try:
         run()

@@ -56,15 +56,9 @@ from covrl.rules.observation import egocentric_memory
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
 from covrl.trainer.remote_env import Obstacles, env_settings
 from covrl.agents.torch_settings import configure_torch
-from covrl.trainer.train import (
-    Endpoints,
-    TrainingStopped,
-    UsageError,
-    check_not_env_settings,
-    default_run_dir,
-    load_on,
-    open_simulators,
-)
+from covrl.trainer.errors import TrainingStopped, UsageError
+from covrl.trainer.simulators import Endpoints, open_simulators
+from covrl.trainer.train import check_not_env_settings, default_run_dir, load_on
 
 
 TEACHERS = ("rollout", "privileged")
