@@ -77,7 +77,8 @@ def refuse_unknown(parser: argparse.ArgumentParser, argv: list[str], unknown: li
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run ``covrl`` with ``argv`` (default: the process arguments) and return its exit code."""
+    """Run ``covrl`` with ``argv`` (default: the process arguments) and return its exit code
+    (130 after Ctrl-C, as a shell reports a command stopped by SIGINT)."""
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     args, unknown = parser.parse_known_args(argv)
@@ -86,7 +87,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:  # Ctrl-C in a command that has nothing of its own to say about it
+        print(f"covrl {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -450,7 +450,7 @@ def add_results_parser(subparsers: argparse._SubParsersAction) -> argparse.Argum
 
 
 def run_results(args: argparse.Namespace) -> int:
-    """``covrl results``: write RESULTS.md; 2 when a folder is missing."""
+    """``covrl results``: write RESULTS.md; 2 when a folder is missing, 130 when interrupted (Ctrl-C)."""
     for folder in (args.models, args.scenarios):
         if not Path(folder).is_dir():
             print(f"covrl results: no folder {folder}; run it from the repository's root", file=sys.stderr)
@@ -458,5 +458,12 @@ def run_results(args: argparse.Namespace) -> int:
     out = Path(args.out).resolve()
     figures = Path(args.figures).resolve()
     cache = None if args.no_cache else EvaluationCache(args.cache)
-    print(f"wrote {write_results(Path(args.models), Path(args.scenarios), out, figures, cache=cache)}")
+    try:
+        written = write_results(Path(args.models), Path(args.scenarios), out, figures, cache=cache)
+    except KeyboardInterrupt:
+        kept = "nothing was kept (--no-cache)" if cache is None else (
+            f"the evaluations finished so far are in {cache.folder}; the same command goes on from them")
+        print(f"covrl results: interrupted before {args.out} was written; {kept}", file=sys.stderr)
+        return 130
+    print(f"wrote {written}")
     return 0

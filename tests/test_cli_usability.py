@@ -4,8 +4,10 @@ suggestions for mistyped options, numbers written ``1e4``, ``--version``, exit c
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -103,6 +105,28 @@ def test_an_unreachable_simulator_is_exit_2_for_train_and_eval(command, tmp_path
     result = covrl(*command, "--connect", endpoint, *extra, timeout=120)
     assert result.returncode == 2, result.stderr
     assert "covrl sim serve --listen" in result.stderr
+
+
+def test_ctrl_c_in_eval_is_one_line_and_exit_130_not_a_traceback():
+    # SIGINT as from a terminal: a process started in the background of a shell inherits it ignored.
+    process = subprocess.Popen([*COVRL, "eval", "--agent", "rollout", "--scenarios", "scenarios/obstacles10-500.jsonl"],
+                               cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
+    try:
+        children = Path(f"/proc/{process.pid}/task/{process.pid}/children")
+        deadline = time.monotonic() + 120
+        while process.poll() is None and not children.read_text().split() and time.monotonic() < deadline:
+            time.sleep(0.05)  # until the evaluation has started its simulator process
+        assert process.poll() is None, process.communicate()[1]
+        time.sleep(1.0)
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr and stderr.splitlines()[-1] == "covrl eval: interrupted", stderr
 
 
 def test_sim_list_with_nothing_there_exits_1_and_suggests_the_endpoint_given():

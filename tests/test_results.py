@@ -70,7 +70,7 @@ def test_results_tables_for_every_set(tmp_path):
 
 
 def test_interrupted_results_keep_what_was_finished(tmp_path):
-    # Each evaluation is stored as soon as it is done: a run killed after the first one leaves it
+    # Each evaluation is stored as soon as it is done: a run stopped after the first one leaves it
     # in the cache, readable, and the next run takes it from there and finishes the document.
     scenarios = tmp_path / "scenarios"
     scenarios.mkdir()
@@ -80,15 +80,20 @@ def test_interrupted_results_keep_what_was_finished(tmp_path):
     models.mkdir()
     shutil.copy(REPO_ROOT / "models" / "paper-ppo-500k.zip", models / "paper-ppo-500k.zip")
     cache = tmp_path / "cache"
+    # SIGINT as from a terminal: a process started in the background of a shell inherits it ignored.
     first = subprocess.Popen(_command(models, scenarios, tmp_path / "RESULTS.md", tmp_path), cwd=REPO_ROOT,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     try:
         deadline = time.monotonic() + 120
         while not list(cache.glob("*.json.gz")) and first.poll() is None and time.monotonic() < deadline:
             time.sleep(0.05)
         assert list(cache.glob("*.json.gz")), "no evaluation was stored before the run ended or two minutes passed"
-        first.send_signal(signal.SIGTERM)  # no handler: the process ends at once, mid-evaluation
+        first.send_signal(signal.SIGINT)  # Ctrl-C, mid-evaluation
         _, stderr = first.communicate(timeout=60)
+        assert first.returncode == 130, stderr
+        assert stderr.splitlines()[-1] == (f"covrl results: interrupted before {tmp_path / 'RESULTS.md'} was written; "
+                                           f"the evaluations finished so far are in {cache}; the same command goes on from them")  # fmt: skip
     finally:
         if first.poll() is None:
             first.kill()
