@@ -35,7 +35,6 @@ from covrl.trainer.vec_env import RemoteVecEnv, RobotMemoryVecEnv
 Endpoints = str | list[str] | None  # one Zenoh endpoint, several (one Zenoh session), or None
 
 
-
 def endpoint_list(connect: Endpoints) -> list[str] | None:
     """
     :return: ``connect`` as a list of endpoints, or None when it names none.

@@ -52,6 +52,7 @@ from covrl.trainer.remote_env import env_settings
 from covrl.trainer.simulators import Endpoints, Simulators, endpoint_list, open_simulators, shown, wait_for_simulators
 from covrl.trainer.training_log import training_logger
 
+
 @dataclass
 class TrainResult:
     """What a finished training run produced and how well its last episodes went."""
