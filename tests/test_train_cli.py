@@ -76,6 +76,17 @@ def wait_for_file(pattern_dir: Path, pattern: str, process: subprocess.Popen, ti
     raise AssertionError(f"no {pattern} in {pattern_dir} after {timeout} s")
 
 
+def command_lines() -> list[str]:
+    """The command lines of the processes running on this machine (Linux ``/proc``)."""
+    lines = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            lines.append(cmdline.read_bytes().replace(b"\0", b" ").decode(errors="replace"))
+        except OSError:  # gone meanwhile
+            pass
+    return lines
+
+
 def assert_one_line_error(result_stderr: str, *fragments: str) -> None:
     """The user-facing error: no traceback, one ``covrl train: error:`` line containing ``fragments``."""
     assert "Traceback" not in result_stderr, result_stderr
@@ -193,6 +204,33 @@ def test_a2c_run_interrupted_by_ctrl_c_prints_a_resume_command_that_works(sim_se
     resumed = covrl_train(*command[2:])
     assert resumed.returncode == 0, resumed.stderr
     assert read_settings(run / "model.zip")["num_timesteps"] >= target
+
+
+def test_ppo_run_stopped_by_sigterm_saves_a_checkpoint_and_stops_its_local_simulator(tmp_path):
+    """``kill`` and ``docker stop`` send SIGTERM: it must stop a run as Ctrl-C does.
+
+    Started as the long runs are: a compiled update (``--steps`` far off), its own local simulator,
+    ``--reconnect``; the signal comes once the run has checkpointed and is learning.
+    """
+    run = tmp_path / "terminated"
+    process = start_covrl_train(
+        "--algo", "ppo", "--steps", "10000000", "--n-envs", "4", "--set", "n_steps=64", "n_epochs=2",
+        "--save-every", "256", "--out", str(run), "--reconnect",
+    )  # fmt: skip
+    # The second checkpoint comes after the first (compiled) update.
+    first = wait_for_file(run / "checkpoints", "step_000000512.zip", process)
+    sim_id = read_settings(first)["simulators"][0]["id"]
+    assert [cmd for cmd in command_lines() if f"--id {sim_id}" in cmd], f"no process serves {sim_id}"
+    process.send_signal(signal.SIGTERM)
+    _, stderr = communicate(process)
+    assert process.returncode == 130, stderr
+    assert "Traceback" not in stderr and "lost the simulator" not in stderr, stderr
+    line = next(line for line in stderr.splitlines() if "resume with: covrl train --resume" in line)
+    assert "interrupted at" in line
+    checkpoint = Path(line.split("checkpoint saved to ")[1].split(";")[0])
+    assert read_settings(checkpoint)["num_timesteps"] >= read_settings(first)["num_timesteps"]
+    # The local simulator went with the trainer: no process of the run is left.
+    assert not [cmd for cmd in command_lines() if f"--id {sim_id}" in cmd], f"local simulator {sim_id} still running"
 
 
 def test_simulator_killed_mid_run_saves_a_checkpoint_and_says_how_to_resume(start_sim_server, tmp_path):
