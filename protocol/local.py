@@ -15,15 +15,38 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from types import TracebackType
 from typing import IO
 
 
 def _terminate_with_parent() -> None:
-    """Run in the child before exec (Linux): deliver SIGTERM to it when the trainer dies, even by SIGKILL."""
+    """Run in the child before exec (Linux): deliver SIGTERM to it when the trainer dies, even by SIGKILL.
+
+    Linux sends it when the *thread* that forked the child ends, not the process: children are
+    therefore forked by :func:`_spawn` on one thread that lives as long as the process.
+    """
     pr_set_pdeathsig = 1
     ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+
+
+_spawner: ThreadPoolExecutor | None = None
+_spawner_lock = threading.Lock()
+
+
+def _spawn(*args: object, **kwargs: object) -> subprocess.Popen:
+    """``subprocess.Popen(*args, **kwargs)`` run on the process's one spawning thread.
+
+    A simulator started from a short-lived thread (a worker that builds an environment and ends)
+    would otherwise get its death signal as soon as that thread ends, and stop under its clients.
+    """
+    global _spawner
+    with _spawner_lock:
+        if _spawner is None:
+            _spawner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="covrl-local-sim-spawner")
+    return _spawner.submit(subprocess.Popen, *args, **kwargs).result()
 
 
 class SimulatorStartError(RuntimeError):
@@ -86,7 +109,7 @@ class LocalSimulator:
         # Files rather than pipes: nobody has to keep reading them while training runs.
         self._stdout = tempfile.TemporaryFile()
         self._stderr = tempfile.TemporaryFile()
-        self.process = subprocess.Popen(
+        self.process = _spawn(
             self.command,
             stdin=subprocess.DEVNULL,
             stdout=self._stdout,
