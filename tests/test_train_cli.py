@@ -233,6 +233,33 @@ def test_ppo_run_stopped_by_sigterm_saves_a_checkpoint_and_stops_its_local_simul
     assert not [cmd for cmd in command_lines() if f"--id {sim_id}" in cmd], f"local simulator {sim_id} still running"
 
 
+def test_ctrl_c_pressed_again_and_again_does_not_cut_the_checkpoint_short(tmp_path):
+    """The first Ctrl-C stops the run; the ones after it, while the checkpoint is written and the
+    simulator stopped, are ignored (with a word), so the user still gets a checkpoint and its resume line."""
+    run = tmp_path / "impatient"
+    process = start_covrl_train(
+        "--algo", "ppo", "--steps", "10000000", "--n-envs", "4", "--set", "n_steps=64", "n_epochs=2",
+        "--save-every", "256", "--no-compile", "--out", str(run),
+    )  # fmt: skip
+    wait_for_file(run / "checkpoints", "step_*.zip", process)
+    for _ in range(100):  # about 2 s of Ctrl-C every 20 ms, or until the trainer has exited
+        if process.poll() is not None:
+            break
+        process.send_signal(signal.SIGINT)
+        time.sleep(0.02)
+    _, stderr = communicate(process)
+    # 130, or killed by a Ctrl-C that came once the interpreter had begun to exit (Python gives
+    # SIGINT back its default action then), after everything below was done.
+    assert process.returncode in (130, -signal.SIGINT), stderr
+    assert "Traceback" not in stderr and "before training started" not in stderr, stderr
+    assert "already stopping" in stderr, stderr
+    lines = [line for line in stderr.splitlines() if "resume with: covrl train --resume" in line]
+    assert len(lines) == 1, stderr
+    checkpoint = Path(lines[0].split("checkpoint saved to ")[1].split(";")[0])
+    model, _ = load_policy(checkpoint, device="cpu")  # written whole
+    assert model.num_timesteps >= 256
+
+
 def test_simulator_killed_mid_run_saves_a_checkpoint_and_says_how_to_resume(start_sim_server, tmp_path):
     sim = start_sim_server()
     run = tmp_path / "lost-run"

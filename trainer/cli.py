@@ -2,13 +2,15 @@
 
 Errors a user can act on (no simulator, protocol version mismatch, simulator lost mid-run,
 invalid arguments) are printed as one line without a traceback, with exit code 2; Ctrl-C
-(or SIGTERM) saves a checkpoint, prints the resume command and exits with 130.
+(or SIGTERM) saves a checkpoint, prints the resume command and exits with 130, and the Ctrl-Cs
+after the first are ignored until it has.
 """
 
 from __future__ import annotations
 
 import argparse
 import faulthandler
+import os
 import signal
 import sys
 from typing import Callable
@@ -48,8 +50,39 @@ def _obstacles(text: str) -> int | list[int]:
     return values[0] if len(values) == 1 else values
 
 
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def stop_on_signals() -> None:
+    """Make Ctrl-C (SIGINT) and ``kill`` / ``docker stop`` (SIGTERM) stop the run in the main thread.
+
+    The first one raises :class:`KeyboardInterrupt`, which the training loop turns into a checkpoint
+    and a resume command. The ones after it are ignored, with one line on stderr: a second Ctrl-C
+    would otherwise cut the checkpoint's writing or the simulator's shutdown short. A signal
+    ignored when the command started (SIGINT in a shell's background job) stays ignored.
+    """
+    for signum in _STOP_SIGNALS:
+        if signal.getsignal(signum) is not signal.SIG_IGN:
+            signal.signal(signum, _interrupt)
+
+
 def _interrupt(signum: int, frame: object) -> None:
+    for other in _STOP_SIGNALS:
+        if signal.getsignal(other) is _interrupt:
+            signal.signal(other, _already_stopping)
     raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+_said_already_stopping = False
+
+
+def _already_stopping(signum: int, frame: object) -> None:
+    global _said_already_stopping
+    if not _said_already_stopping:
+        _said_already_stopping = True
+        # os.write, not print: the main thread may be inside a write to stderr right now.
+        os.write(2, f"covrl: already stopping (writing the checkpoint, stopping the simulator); "
+                    f"{signal.Signals(signum).name} ignored; kill -9 {os.getpid()} quits at once\n".encode())  # fmt: skip
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -221,7 +254,7 @@ def imitate_main(args: argparse.Namespace) -> int:
     """
     from covrl.trainer.imitation import run_imitation
 
-    signal.signal(signal.SIGTERM, _interrupt)
+    stop_on_signals()
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     return _exit_code(
         "imitate",
@@ -291,8 +324,8 @@ def main(args: argparse.Namespace) -> int:
     # Imported here so that `covrl --help` and the simulator commands do not load torch.
     from covrl.trainer.train import run_training
 
-    # `kill` / `docker stop` (SIGTERM) stop training like Ctrl-C: checkpoint, resume command.
-    signal.signal(signal.SIGTERM, _interrupt)
+    # Ctrl-C, `kill` and `docker stop` (SIGTERM) stop training: checkpoint, resume command.
+    stop_on_signals()
     # `kill -USR1 <pid>` prints every thread's stack to stderr: to see where a stuck run waits.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     return _exit_code(
