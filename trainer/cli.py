@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import faulthandler
-import os
 import signal
 import sys
 from typing import Callable
@@ -48,41 +47,6 @@ def _obstacles(text: str) -> int | list[int]:
     if len(values) not in (1, 2) or min(values) < 0 or values != sorted(values):
         raise argparse.ArgumentTypeError(f"expected a count K or a range LOW-HIGH, got {text!r}")
     return values[0] if len(values) == 1 else values
-
-
-_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-def stop_on_signals() -> None:
-    """Make Ctrl-C (SIGINT) and ``kill`` / ``docker stop`` (SIGTERM) stop the run in the main thread.
-
-    The first one raises :class:`KeyboardInterrupt`, which the training loop turns into a checkpoint
-    and a resume command. The ones after it are ignored, with one line on stderr: a second Ctrl-C
-    would otherwise cut the checkpoint's writing or the simulator's shutdown short. A signal
-    ignored when the command started (SIGINT in a shell's background job) stays ignored.
-    """
-    for signum in _STOP_SIGNALS:
-        if signal.getsignal(signum) is not signal.SIG_IGN:
-            signal.signal(signum, _interrupt)
-
-
-def _interrupt(signum: int, frame: object) -> None:
-    for other in _STOP_SIGNALS:
-        if signal.getsignal(other) is _interrupt:
-            signal.signal(other, _already_stopping)
-    raise KeyboardInterrupt(signal.Signals(signum).name)
-
-
-_said_already_stopping = False
-
-
-def _already_stopping(signum: int, frame: object) -> None:
-    global _said_already_stopping
-    if not _said_already_stopping:
-        _said_already_stopping = True
-        # os.write, not print: the main thread may be inside a write to stderr right now.
-        os.write(2, f"covrl: already stopping (writing the checkpoint, stopping the simulator); "
-                    f"{signal.Signals(signum).name} ignored; kill -9 {os.getpid()} quits at once\n".encode())  # fmt: skip
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -253,8 +217,9 @@ def imitate_main(args: argparse.Namespace) -> int:
         fitted so far is saved).
     """
     from covrl.trainer.imitation import run_imitation
+    from covrl.trainer.stopping import stop_on_signals
 
-    stop_on_signals()
+    stop_on_signals()  # the first Ctrl-C or SIGTERM stops; the ones after it are ignored
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     return _exit_code(
         "imitate",
@@ -322,6 +287,7 @@ def main(args: argparse.Namespace) -> int:
     :return: the exit code: 0 done, 2 an error the user can act on, 130 interrupted.
     """
     # Imported here so that `covrl --help` and the simulator commands do not load torch.
+    from covrl.trainer.stopping import stop_on_signals
     from covrl.trainer.train import run_training
 
     # Ctrl-C, `kill` and `docker stop` (SIGTERM) stop training: checkpoint, resume command.

@@ -58,6 +58,7 @@ from covrl.trainer.remote_env import Obstacles, env_settings
 from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.errors import TrainingStopped, UsageError
 from covrl.trainer.simulators import Endpoints, open_simulators
+from covrl.trainer.stopping import raise_if_stop_requested
 from covrl.trainer.train import check_not_env_settings, default_run_dir, load_on
 
 
@@ -331,6 +332,7 @@ def run_imitation(
 
         for number, length in enumerate(per_round):
             try:
+                raise_if_stop_requested()  # a signal's KeyboardInterrupt lost on its way up stops here
                 student = None if number == 0 and init is None else (fit.sample if sample else fit.act)
                 parts = []
                 for number_of_world, (one, teacher) in enumerate(zip(envs, teachers)):

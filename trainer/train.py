@@ -50,6 +50,7 @@ from covrl.trainer.overlap import overlapped_class
 from covrl.trainer.periodic_eval import evaluation_callbacks
 from covrl.trainer.remote_env import env_settings
 from covrl.trainer.simulators import Endpoints, Simulators, endpoint_list, open_simulators, shown, wait_for_simulators
+from covrl.trainer.stopping import StopRequestCallback
 from covrl.trainer.training_log import training_logger
 
 
@@ -424,7 +425,7 @@ def run_training(
             try:
                 model.learn(
                     total_timesteps=steps - model.num_timesteps,
-                    callback=[stats, checkpoints, progress, *evaluations],
+                    callback=[StopRequestCallback(), stats, checkpoints, progress, *evaluations],
                     reset_num_timesteps=False,
                 )
                 break
