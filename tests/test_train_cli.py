@@ -333,6 +333,7 @@ def test_protocol_version_mismatch_names_both_versions(tmp_path):
         (["--algo", "ppo", "--scenarios", "no-such-layouts.jsonl"], "--scenarios no-such-layouts.jsonl"),
         (["--algo", "ppo", "--scenarios", "scenarios/obstacles5-100.jsonl", "--obstacles", "5"], "drop --obstacles"),
         (["--algo", "ppo", "--scenarios", "README.md"], "--scenarios: README.md"),
+        (["--algo", "ppo", "--steps", "10", "--out", "README.md/run"], "--out README.md/run: cannot create the run directory"),
         (["--algo", "ppo", "--max-steps", "0"], "--max-steps: expected a positive integer"),
     ],
 )

@@ -59,7 +59,7 @@ from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.errors import TrainingStopped, UsageError
 from covrl.trainer.simulators import Endpoints, open_simulators
 from covrl.trainer.stopping import raise_if_stop_requested
-from covrl.trainer.train import check_not_env_settings, default_run_dir, load_on
+from covrl.trainer.train import check_not_env_settings, default_run_dir, load_on, make_run_dir
 
 
 TEACHERS = ("rollout", "privileged")
@@ -317,7 +317,7 @@ def run_imitation(
         quantum = QUANTUM if observation == "local" else 1.0
         fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed, quantum)
         rng = np.random.default_rng(seed)
-        run_dir.mkdir(parents=True, exist_ok=True)
+        make_run_dir(run_dir)
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
 
         started, played, history = time.time(), started_at, []

@@ -140,6 +140,19 @@ def default_run_dir(algo: str, obstacles: int | list[int], base: str | Path = "r
     return path
 
 
+def make_run_dir(run_dir: Path) -> None:
+    """
+    Create the run directory and its parents (nothing happens if it exists).
+
+    :raises UsageError: naming the directory and the reason, when it cannot be created.
+    """
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {run_dir}: cannot create the run directory ({exc.strerror or exc}); "
+                         "choose a directory you can write to") from None  # fmt: skip
+
+
 def resume_command(
     checkpoint: Path,
     steps: int,
@@ -394,7 +407,7 @@ def run_training(
         else:
             # A copy: SB3 writes into policy_kwargs (A2C adds its optimizer class), settings stay JSON.
             model = cls("MlpPolicy", sims.env, seed=seed, device=device, verbose=0, **model_kwargs(hyperparams))
-        run_dir.mkdir(parents=True, exist_ok=True)
+        make_run_dir(run_dir)
         if isinstance(model, CompiledUpdate):
             model.compile_update = worth_compiling(steps - model.num_timesteps) if compile_update is None else compile_update
         model.set_logger(training_logger(run_dir, verbose))
