@@ -89,6 +89,10 @@ def run_eval(args: argparse.Namespace) -> int:
         return _usage("give --scenarios FILE, e.g. --scenarios scenarios/open-100.jsonl")
     if args.num_envs < 1 or args.repeat < 1 or (args.max_steps is not None and args.max_steps < 1):
         return _usage("--num-envs, --repeat and --max-steps must be positive")
+    for option, out in (("--csv", args.csv), ("--trajectories", args.trajectories)):
+        problem = _unwritable(out)
+        if problem:  # said before the evaluation, not after it
+            return _usage(f"{option} {out}: {problem}")
     try:
         scenarios = read_scenarios(args.scenarios)
         sizes = {(s.width, s.height) for s in scenarios}
@@ -123,11 +127,31 @@ def run_eval(args: argparse.Namespace) -> int:
         print(format_repeats(summaries))
     for failure in failed:  # the rows that could not be evaluated, one line each
         print(f"covrl eval: {failure.agent}: not evaluated: {failure.message}", file=sys.stderr)
-    if args.csv:
-        write_csv(args.csv, rows)
-    if args.trajectories:
-        write_trajectories(args.trajectories, [episode for episode, _ in rows])
+    try:
+        if args.csv:
+            write_csv(args.csv, rows)
+        if args.trajectories:
+            write_trajectories(args.trajectories, [episode for episode, _ in rows])
+    except OSError as exc:  # the table above is printed: only the file is missing
+        return _usage(f"could not write {exc.filename or 'the output file'}: {exc.strerror or exc}")
     return 1 if failed else 0
+
+
+def _unwritable(out: str | None) -> str:
+    """Why the output file ``out`` could not be written (its folder cannot be created, or it is a
+    folder), or ``""``. The folder is created here, as writing it would."""
+    if not out:
+        return ""
+    path = Path(out)
+    if path.is_dir():
+        return "is a directory; give a file name"
+    if path.parent.exists() and not path.parent.is_dir():
+        return f"{path.parent} is a file, not a folder"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"cannot create its folder {path.parent} ({exc.strerror or exc})"
+    return ""
 
 
 def _usage(message: str) -> int:

@@ -202,6 +202,13 @@ def test_eval_errors_say_what_to_do(tmp_path, capsys):
     assert "covrl train" in capsys.readouterr().err
     assert main(["eval", "--scenarios", str(good)]) == 2
     assert "--agent" in capsys.readouterr().err
+    # An output that cannot be written is said before any episode is played.
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert main(["eval", "--agent", "rollout", "--scenarios", str(good), "--csv", str(blocker / "episodes.csv")]) == 2
+    assert f"--csv {blocker / 'episodes.csv'}: {blocker} is a file, not a folder" in capsys.readouterr().err
+    assert main(["eval", "--agent", "rollout", "--scenarios", str(good), "--trajectories", str(tmp_path)]) == 2
+    assert f"--trajectories {tmp_path}: is a directory" in capsys.readouterr().err
 
 
 def test_the_repo_scenario_sets_are_what_the_readme_commands_write(tmp_path):
