@@ -436,7 +436,10 @@ def run_scenarios(args: argparse.Namespace) -> int:
     except ValueError as exc:
         return refuse(str(exc))
     if args.out:
-        write_scenarios(args.out, scenarios)
+        try:
+            write_scenarios(args.out, scenarios)
+        except OSError as exc:
+            return refuse(f"--out {args.out}: cannot write it ({exc.strerror or exc}); give a file in a folder you can write to")
     else:
         for scenario in scenarios:
             sys.stdout.write(json.dumps(scenario.to_dict()) + "\n")

@@ -125,3 +125,10 @@ def test_the_scenarios_command_refuses_floor_options_it_cannot_honour():
     assert result.returncode == 2 and "hallway" in result.stderr
     result = run_scenarios("--size", "9", "--count", "1", "--seed", "0")  # random layouts need --obstacles
     assert result.returncode == 2 and "--obstacles" in result.stderr
+
+
+def test_the_scenarios_command_says_in_one_line_when_its_out_file_cannot_be_written(tmp_path: Path):
+    result = run_scenarios("--obstacles", "2", "--count", "1", "--seed", "0", "--out", str(tmp_path))
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert f"--out {tmp_path}: cannot write it (Is a directory)" in result.stderr
+    assert not list(tmp_path.parent.glob(f".{tmp_path.name}.*.tmp"))  # no temporary file left beside it
