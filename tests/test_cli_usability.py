@@ -113,9 +113,11 @@ def test_ctrl_c_in_eval_is_one_line_and_exit_130_not_a_traceback():
                                cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     try:
-        children = Path(f"/proc/{process.pid}/task/{process.pid}/children")
+        # Any of its threads may have forked the simulator: each thread lists its own children.
+        threads = Path(f"/proc/{process.pid}/task")
+        has_child = lambda: any(c.read_text().split() for c in threads.glob("*/children"))  # noqa: E731
         deadline = time.monotonic() + 120
-        while process.poll() is None and not children.read_text().split() and time.monotonic() < deadline:
+        while process.poll() is None and not has_child() and time.monotonic() < deadline:
             time.sleep(0.05)  # until the evaluation has started its simulator process
         assert process.poll() is None, process.communicate()[1]
         time.sleep(1.0)

@@ -19,6 +19,8 @@ from covrl.trainer import stopping
 def stop_signals():
     """Install the policy for one test, then give SIGINT and SIGTERM back their handlers."""
     before = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}
+    # As from a terminal: a suite started in a shell's background inherits SIGINT ignored.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     stopping.stop_on_signals()
     yield
     for signum, handler in before.items():
