@@ -36,6 +36,16 @@ _spawner: ThreadPoolExecutor | None = None
 _spawner_lock = threading.Lock()
 
 
+def _forget_spawner() -> None:
+    """In a forked child: the spawning thread did not come along (fork copies only the calling
+    thread), so the child makes its own when it first needs one instead of waiting on a ghost."""
+    global _spawner, _spawner_lock
+    _spawner, _spawner_lock = None, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_spawner)
+
+
 def _spawn(*args: object, **kwargs: object) -> subprocess.Popen:
     """``subprocess.Popen(*args, **kwargs)`` run on the process's one spawning thread.
 

@@ -69,3 +69,23 @@ def test_a_simulator_goes_with_a_parent_killed_by_sigkill():
         parent.wait()
         if "sim_pid" in locals() and _alive(sim_pid):
             os.kill(sim_pid, 9)
+
+
+def test_a_forked_child_starts_its_own_simulator():
+    # A worker forked after its parent started a simulator (gymnasium's AsyncVectorEnv forks on
+    # Linux) has no spawning thread of its own until it needs one; it must not wait on the parent's.
+    script = (
+        "import os\n"
+        "from covrl.protocol.local import LocalSimulator\n"
+        "with LocalSimulator():\n"
+        "    pass\n"
+        "pid = os.fork()\n"
+        "if pid == 0:\n"
+        "    with LocalSimulator() as sim:\n"
+        "        print('child started', sim.sim_id, flush=True)\n"
+        "    os._exit(0)\n"
+        "print('child exit', os.waitpid(pid, 0)[1], flush=True)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, timeout=90)
+    assert done.returncode == 0, done.stderr
+    assert "child started local-" in done.stdout and "child exit 0" in done.stdout, done.stdout + done.stderr
