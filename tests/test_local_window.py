@@ -8,10 +8,12 @@ import sys
 import numpy as np
 import pytest
 
-from covrl.agents.local_window import BLOCK, COARSE, FINE, LOCAL_SIZE, QUANTUM, frontier_distance, local_window
+from covrl.agents.local_window import (BLOCK, COARSE, FINE, LOCAL_SIZE, QUANTUM, frontier_distance, local_window,
+                                      symmetries)
 from conftest import REPO_ROOT
 from covrl.agents.checkpoints import read_settings
 from covrl.agents.memory import RobotMemory
+from covrl.rules.grid import MOVES
 from covrl.sim_server.in_process import InProcessSession
 
 FINE_CELLS, COARSE_CELLS = FINE * FINE, COARSE * COARSE
@@ -93,14 +95,80 @@ def test_frontier_distance_marks_cells_that_reach_no_useful_cell():
 
 
 @pytest.mark.timeout(900)  # a real training run and an evaluation: minutes on two shared cores
+def turn_map(position, covered, obstacles, mirror_x, mirror_y, transpose):
+    """Robot cells ``(k, 2)`` and ``(k, height, width)`` maps turned as :func:`symmetries` turns observations."""
+    position, height, width = position.copy(), covered.shape[1], covered.shape[2]
+    if mirror_x:
+        position[:, 0], covered, obstacles = width - 1 - position[:, 0], covered[..., ::-1], obstacles[..., ::-1]
+    if mirror_y:
+        position[:, 1], covered, obstacles = height - 1 - position[:, 1], covered[..., ::-1, :], obstacles[..., ::-1, :]
+    if transpose:
+        position, covered, obstacles = position[:, ::-1].copy(), covered.swapaxes(1, 2), obstacles.swapaxes(1, 2)
+    return position, np.ascontiguousarray(covered), np.ascontiguousarray(obstacles)
+
+
+@pytest.mark.parametrize("width, height", [(12, 12), (20, 9)])
+def test_the_symmetries_turn_the_observation_and_the_moves_as_they_turn_the_map(width, height):
+    rng = np.random.default_rng(4)
+    k = 16
+    covered = rng.random((k, height, width)) < 0.4
+    obstacles = (rng.random((k, height, width)) < 0.12) & ~covered
+    position = np.stack([rng.integers(width, size=k), rng.integers(height, size=k)], axis=1)
+    obstacles[np.arange(k), position[:, 1], position[:, 0]] = False
+    obs = local_window(position, covered, obstacles)
+    index, moves = symmetries()
+    assert index.shape == (8, LOCAL_SIZE) and moves.shape == (8, 4)
+    assert (np.sort(index, axis=1) == np.arange(LOCAL_SIZE)).all() and (np.sort(moves, axis=1) == np.arange(4)).all()
+    assert len({row.tobytes() for row in index}) == 8  # eight different turns, the first the identity
+    assert (index[0] == np.arange(LOCAL_SIZE)).all() and (moves[0] == np.arange(4)).all()
+    turns = [(x, y, t) for x in (False, True) for y in (False, True) for t in (False, True)]
+    for g, turn in enumerate(turns):
+        turned_position, turned_covered, turned_obstacles = turn_map(position, covered, obstacles, *turn)
+        np.testing.assert_array_equal(local_window(turned_position, turned_covered, turned_obstacles), obs[:, index[g]])
+        for move in range(4):
+            # Move `move` on the turned map lands where move `moves[g, move]` lands on the map, turned.
+            original = position + np.array(MOVES[moves[g, move]])
+            landed, _, _ = turn_map(original, covered, obstacles, *turn)  # cells off the grid turn alike
+            assert (landed == turned_position + np.array(MOVES[move])).all(), (turn, move)
+
+
+@pytest.mark.parametrize("turned", [False, True])
+def test_a_fit_with_symmetries_learns_the_mirrored_state_too(turned):
+    import gymnasium as gym
+    import torch
+    from sb3_contrib.common.maskable.policies import MaskableActorCriticPolicy
+    from covrl.trainer.imitation import _Fit
+
+    torch.manual_seed(0)
+    space = gym.spaces.Box(-1.0, 1.0, (LOCAL_SIZE,), dtype=np.float32)
+    policy = MaskableActorCriticPolicy(space, gym.spaces.Discrete(4), lambda _: 1e-3)
+    fit = _Fit(policy, 1e-3, 64, 0.99, 0, QUANTUM, symmetries() if turned else None)
+    # One state, the robot in a corridor's west end: its only label is east.
+    covered = np.zeros((1, 9, 9), dtype=bool)
+    covered[0, 4, :3] = True
+    obs = local_window(np.array([[1, 4]]), covered, np.zeros((1, 9, 9), dtype=bool))
+    every_move = np.ones((1, 1, 4), dtype=bool)
+    east = np.array([[[True, False, False, False]]])
+    fit.add([(fit.encode(obs), every_move[0], east[0], np.zeros(1, np.float32), np.array([True]))])
+    for _ in range(300):
+        fit.epoch()
+    mirrored = obs[:, symmetries()[0][4]]  # x mirrored: the same state at the corridor's east end, label west
+    assert fit.act(obs, every_move[0])[0] == 0
+    if turned:
+        assert fit.act(mirrored, every_move[0])[0] == 1
+    else:  # never shown the mirrored state, the policy plays east there too
+        assert fit.act(mirrored, every_move[0])[0] == 0
+
+
 def test_covrl_imitate_on_two_grid_sizes_gives_a_policy_covrl_eval_runs_on_a_16_by_16_set(tmp_path):
     run = tmp_path / "local"
     done = covrl("imitate", "--observation", "local", "--sizes", "9,16", "--density", "0-0.12", "--steps", "3200",
-                 "--rounds", "2", "--n-envs", "16", "--epochs", "2", "--seed", "0", "--out", str(run))  # fmt: skip
+                 "--rounds", "2", "--n-envs", "16", "--epochs", "2", "--seed", "0", "--symmetries", "--out", str(run))  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "round 2/2: 3200 steps" in done.stdout
     settings = read_settings(run / "model.zip")
     assert settings["env"]["observation"] == "local" and settings["imitation"]["sizes"] == [9, 16]
+    assert settings["imitation"]["symmetries"] is True
     first = settings["imitation"]["history"][0]
     assert first["success_9"] > 0.9 and first["episodes"] > 0  # the teacher, playing on both sizes, covers its 9 x 9 layouts
     assert {"agreement_16", "success_16", "length_16"} <= set(first)
@@ -139,7 +207,12 @@ def test_covrl_imitate_refuses_floors_it_cannot_draw(tmp_path, args, message):
     assert not (tmp_path / "run").exists()
 
 
-def test_covrl_imitate_refuses_sizes_with_the_egocentric_observation(tmp_path):
-    done = covrl("imitate", "--sizes", "9,16", "--out", str(tmp_path / "run"), timeout=60)
+@pytest.mark.parametrize("args, message", [
+    (["--sizes", "9,16"], "--sizes needs --observation local"),
+    (["--symmetries"], "--symmetries needs --observation local"),
+])  # fmt: skip
+def test_covrl_imitate_refuses_size_free_options_with_the_egocentric_observation(tmp_path, args, message):
+    done = covrl("imitate", *args, "--out", str(tmp_path / "run"), timeout=60)
     assert done.returncode == 2
-    assert "--sizes needs --observation local" in done.stderr
+    assert message in done.stderr
+    assert not (tmp_path / "run").exists()

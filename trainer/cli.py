@@ -187,6 +187,9 @@ def _register_imitate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--floors", type=_floors, default=[], metavar="KIND,...",
                         help="with --sizes: train on generated floors too (rooms, aisles, or both: rooms,aisles), "
                         "one more session per size and kind")
+    parser.add_argument("--symmetries", action="store_true",
+                        help="with --observation local: fit every state turned or mirrored by one of the grid's eight "
+                        "symmetries, drawn at random per minibatch")
     parser.set_defaults(func=imitate_main)  # fmt: skip
 
 
@@ -248,6 +251,7 @@ def imitate_main(args: argparse.Namespace) -> int:
             sizes=args.sizes,
             density=args.density,
             floors=args.floors,
+            symmetries=args.symmetries,
         ),
     )
 

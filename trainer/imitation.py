@@ -21,6 +21,11 @@ DAgger (Ross et al., 2011), one round after another:
    set of best moves, and the critic on the discounted returns of the episodes played.
 
 ``init`` starts from an earlier run's policy instead, every round played by the student.
+With ``symmetries`` (``local`` observation only), every state of a minibatch is shown turned or
+mirrored by one of the grid's eight symmetries drawn at random, its labels turned with it
+(:func:`covrl.agents.local_window.symmetries`): eight times the states for the price of one
+teacher call. The rollout planner's tie-break orders are not all symmetric, so on the turned map
+the planner itself might rate other moves best: the labels are its best moves on the map it saw.
 With ``sizes``, every round plays one session per grid size (random obstacles), and with
 ``floors`` one more per size and floor kind, whose session deals layouts of
 :func:`covrl.rules.floors.training_floors` (rooms behind walls with doorways, shelf aisles).
@@ -44,6 +49,7 @@ import torch
 from covrl.rules.bitgrid import bit_grid
 from covrl.agents.checkpoints import algorithm_class, read_settings, save_checkpoint
 from covrl.agents.local_window import QUANTUM
+from covrl.agents.local_window import symmetries as local_symmetries
 from covrl.agents.memory import SIZE_FREE_OBSERVATIONS
 from covrl.agents.planners import RolloutPlanner
 from covrl.agents.robot_map import RobotMap
@@ -168,6 +174,7 @@ def run_imitation(
     sizes: list[int] | tuple[int, ...] = (),
     density: tuple[float, float] | None = None,
     floors: list[str] | tuple[str, ...] = (),
+    symmetries: bool = False,
 ) -> ImitationResult:
     """
     Train a MaskablePPO policy by DAgger on the ``rollout`` planner (see the module docstring).
@@ -211,6 +218,8 @@ def run_imitation(
         for each size and kind, ``n_envs`` more environments that deal ``FLOORS_PER_WORLD``
         generated floors. A floor session whose layouts exceed the simulator's work budget is
         refused by it (fewer ``n_envs``, smaller sizes, or a larger ``--max-request-work``).
+    :param symmetries: fit every state in a random one of its eight rotations and reflections
+        (``local`` only; see the module docstring).
     :raises UsageError: invalid arguments, or an ``out`` that already holds a run.
     """
     if teacher_name not in TEACHERS:
@@ -223,6 +232,8 @@ def run_imitation(
         raise UsageError(f"--observation {observation!r}: choose egocentric or local")
     if sizes and observation not in SIZE_FREE_OBSERVATIONS:
         raise UsageError("--sizes needs --observation local: the egocentric observation's size is the grid's")
+    if symmetries and observation != "local":
+        raise UsageError("--symmetries needs --observation local: it turns the robot-centred local window")
     if floors and not sizes:
         raise UsageError("--floors needs --sizes: the floor sessions are drawn at each of those grid sizes")
     unknown = [kind for kind in floors if kind not in FLOOR_LAYOUTS]
@@ -273,7 +284,7 @@ def run_imitation(
                  "batch_size": batch_size, "learning_rate": learning_rate,
                  "init": None if init is None else str(init), "sample": sample,
                  "sizes": list(sizes), "density": None if density is None else list(density),
-                 "floors": list(floors)}  # fmt: skip
+                 "floors": list(floors), "symmetries": symmetries}  # fmt: skip
     if start_from:
         imitation["before"] = start_from.get("imitation")
     settings: dict[str, Any] = {
@@ -315,7 +326,8 @@ def run_imitation(
             for kwargs in world_kwargs
         ]
         quantum = QUANTUM if observation == "local" else 1.0
-        fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed, quantum)
+        fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed, quantum,
+                   local_symmetries() if symmetries else None)  # fmt: skip
         rng = np.random.default_rng(seed)
         make_run_dir(run_dir)
         write_atomic(run_dir / "settings.json", json.dumps(settings, indent=2, sort_keys=True).encode())
@@ -453,9 +465,18 @@ class _Fit:
     """The kept states and the supervised fit of a MaskablePPO policy's actor and critic."""
 
     def __init__(
-        self, policy: Any, learning_rate: float, batch_size: int, gamma: float, seed: int | None, quantum: float = 1.0
+        self,
+        policy: Any,
+        learning_rate: float,
+        batch_size: int,
+        gamma: float,
+        seed: int | None,
+        quantum: float = 1.0,
+        symmetries: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.policy = policy
+        # (observation index, move) permutations a minibatch's states are turned by, one drawn per state.
+        self.symmetries = symmetries
         # Observations are kept as small integers: 0/1 planes (quantum 1), or multiples of quantum in [-1, 1].
         self.quantum = quantum
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=learning_rate)
@@ -532,9 +553,16 @@ class _Fit:
         self.policy.set_training_mode(True)
         for start in range(0, len(order), self.batch_size):
             batch = order[start : start + self.batch_size]
-            x = torch.as_tensor(obs[batch], dtype=torch.float32) * self.quantum
-            allowed = torch.as_tensor(masks[batch], dtype=torch.bool)
-            best = torch.as_tensor(labels[batch], dtype=torch.bool) & allowed
+            x_batch, masks_batch, labels_batch = obs[batch], masks[batch], labels[batch]
+            if self.symmetries is not None:
+                index, moves = self.symmetries
+                turn = self.rng.integers(len(index), size=len(batch))
+                x_batch = np.take_along_axis(x_batch, index[turn], axis=1)
+                masks_batch = np.take_along_axis(masks_batch, moves[turn], axis=1)
+                labels_batch = np.take_along_axis(labels_batch, moves[turn], axis=1)
+            x = torch.as_tensor(x_batch, dtype=torch.float32) * self.quantum
+            allowed = torch.as_tensor(masks_batch, dtype=torch.bool)
+            best = torch.as_tensor(labels_batch, dtype=torch.bool) & allowed
             log_probs = torch.log_softmax(self._logits(x).masked_fill(~allowed, -1e9), dim=1)
             # -log P(one of the best moves): any of the teacher's tied moves is right.
             weight = torch.as_tensor(weights[batch])
