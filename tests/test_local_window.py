@@ -8,13 +8,13 @@ import sys
 import numpy as np
 import pytest
 
-from covrl.agents.local_window import (BLOCK, COARSE, FINE, LOCAL_SIZE, QUANTUM, frontier_distance, local_window,
-                                      symmetries)
+from covrl.agents.local_window import BLOCK, COARSE, FINE, LOCAL_SIZE, QUANTUM, frontier_distance, local_window
 from conftest import REPO_ROOT
 from covrl.agents.checkpoints import read_settings
 from covrl.agents.memory import RobotMemory
 from covrl.rules.grid import MOVES
 from covrl.sim_server.in_process import InProcessSession
+from covrl.trainer.symmetries import local_symmetries as symmetries
 
 FINE_CELLS, COARSE_CELLS = FINE * FINE, COARSE * COARSE
 
