@@ -65,3 +65,14 @@ def test_the_local_floor_planner_covers_rooms_it_never_saw_on_a_grid_larger_than
     planner = evaluate(lambda s: InProcessSession(**s), make_agent("rollout"), scenarios, num_envs=7).episodes
     mean = sum(e.steps for e in episodes) / len(episodes)
     assert mean <= 1.5 * sum(e.steps for e in planner) / len(planner)
+
+
+def test_the_symmetric_floor_planner_covers_rooms_within_a_third_more_steps_than_rollout():
+    # models/README.md: 100% / 179.90 steps over the 100 rooms of 16 x 16 (1.16x rollout's 155.52;
+    # sampling, seed 0). On the first 8, played together, it took 1.17x rollout's steps.
+    scenarios = read_scenarios(REPO_ROOT / "scenarios" / "rooms16-100.jsonl")[:8]
+    agent = load_model_agent(REPO_ROOT / "models" / "local-floor-planner-sym.zip", seed=0)
+    episodes = evaluate(lambda s: InProcessSession(**s), agent, scenarios, num_envs=8).episodes
+    assert all(e.success and not e.collided for e in episodes)
+    planner = evaluate(lambda s: InProcessSession(**s), make_agent("rollout"), scenarios, num_envs=8).episodes
+    assert sum(e.steps for e in episodes) <= 1.3 * sum(e.steps for e in planner)
