@@ -94,7 +94,6 @@ def test_frontier_distance_marks_cells_that_reach_no_useful_cell():
     assert frontier_distance(useful, passable)[0, 0].tolist() == [-1, -1, -1, 1, 0]
 
 
-@pytest.mark.timeout(900)  # a real training run and an evaluation: minutes on two shared cores
 def turn_map(position, covered, obstacles, mirror_x, mirror_y, transpose):
     """Robot cells ``(k, 2)`` and ``(k, height, width)`` maps turned as :func:`symmetries` turns observations."""
     position, height, width = position.copy(), covered.shape[1], covered.shape[2]
@@ -160,6 +159,7 @@ def test_a_fit_with_symmetries_learns_the_mirrored_state_too(turned):
         assert fit.act(mirrored, every_move[0])[0] == 0
 
 
+@pytest.mark.timeout(900)  # a real training run and an evaluation: minutes on two shared cores
 def test_covrl_imitate_on_two_grid_sizes_gives_a_policy_covrl_eval_runs_on_a_16_by_16_set(tmp_path):
     run = tmp_path / "local"
     done = covrl("imitate", "--observation", "local", "--sizes", "9,16", "--density", "0-0.12", "--steps", "3200",
