@@ -120,8 +120,12 @@ def plot_imitation(checkpoint: str | Path, out: str | Path) -> Path:
     return _draw(series, list(IMITATION_TAGS), f"{Path(checkpoint).stem}: DAgger rounds (the policy's own episodes)", out)
 
 
-def steps_label(steps: float, _position: object = None) -> str:
-    """A step count as an axis label: ``0``, ``500``, ``200k``, ``1.5M``, ``40M``."""
+def axis_steps_label(steps: float, _position: object = None) -> str:
+    """A step count as an axis label: ``0``, ``500``, ``200k``, ``1.5M``, ``40M``.
+
+    Unlike :func:`covrl.evaluation.paper.steps_label` (milestone file names, which stay exact
+    integers such as ``2048``), a tick between round numbers may read ``1.5M``.
+    """
     for scale, suffix in ((1e6, "M"), (1e3, "k")):
         if abs(steps) >= scale:
             return f"{steps / scale:.4g}{suffix}"
@@ -141,7 +145,7 @@ def _draw(series: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]], found: li
             axis.plot(steps, values, label=label, linewidth=1.2, marker="o" if len(steps) < 30 else None, markersize=3)
         axis.set_title(tag)
         axis.set_xlabel("steps")
-        axis.xaxis.set_major_formatter(FuncFormatter(steps_label))  # 200k, 1.5M: long integers overlap
+        axis.xaxis.set_major_formatter(FuncFormatter(axis_steps_label))  # 200k, 1.5M: long integers overlap
         axis.grid(alpha=0.3)
         if len(series[tag]) > 1:
             axis.legend(fontsize=7)

@@ -97,9 +97,9 @@ def test_plot_draws_the_training_curves_from_tensorboard_logs(tmp_path):
 
 
 def test_plot_labels_step_counts_short_enough_not_to_overlap():
-    from covrl.evaluation.plot import steps_label
+    from covrl.evaluation.plot import axis_steps_label
 
-    assert [steps_label(v) for v in (0, 500, 200_000, 1_500_000, 40_000_000, 2_048)] == ["0", "500", "200k", "1.5M", "40M", "2.048k"]
+    assert [axis_steps_label(v) for v in (0, 500, 200_000, 1_500_000, 40_000_000, 2_048)] == ["0", "500", "200k", "1.5M", "40M", "2.048k"]
 
 
 def test_plot_without_logs_says_how_to_make_them(tmp_path, capsys):
