@@ -17,6 +17,10 @@ optimistic map because the base policy's path only crosses cells whose windows a
 covered, so it can jump straight to each target. On a fully known map a rollout is never
 worse than the best of its base policies (each is a fixed feedback rule, so following it from
 the state it leads to gives the rest of its own run), and usually much better.
+With a ``lookahead`` of ``k`` moves, every sequence of ``k`` moves onto cells not known to be
+obstacles is simulated before the base policy takes over, and a first move is rated by its best
+sequence. Each move more costs up to four times the planning time; on the larger grids two moves
+plan a little shorter coverage than one (the teacher of ``covrl imitate --lookahead``).
 """
 
 from __future__ import annotations
@@ -176,12 +180,17 @@ class RolloutPlanner:
 
     :param grid: the grid geometry.
     :param preferences: cell orders for the base policy (default :func:`cell_preferences`).
+    :param lookahead: moves simulated in every order before the base policy takes over (1: the
+        ``rollout`` planner; each more multiplies the planning time by up to four).
     """
 
     name = "rollout"
 
-    def __init__(self, grid: BitGrid, preferences: list[Sequence[int]] | None = None) -> None:
+    def __init__(self, grid: BitGrid, preferences: list[Sequence[int]] | None = None, lookahead: int = 1) -> None:
+        if isinstance(lookahead, bool) or not isinstance(lookahead, int) or lookahead < 1:
+            raise ValueError(f"lookahead must be a whole number of moves, at least 1, got {lookahead!r}")
         self.grid = grid
+        self.lookahead = lookahead
         preferences = preferences if preferences is not None else cell_preferences(grid)
         self.base_policies = [BasePolicy(grid, preference) for preference in preferences]
 
@@ -218,16 +227,32 @@ class RolloutPlanner:
             if cell == robot.position and not grid.window[cell] & uncovered:
                 continue  # a move off the grid that uncovers nothing is a wasted step
             rest = uncovered & ~grid.window[cell]
-            limit = None if best is None else best - 1
-            shortest = None
-            for policy in self.base_policies:
-                cost = policy.cost(cell, rest, passable, limit)
-                if cost is not None:
-                    shortest = limit = cost
+            shortest = self._shortest(cell, rest, passable, self.lookahead - 1, None if best is None else best - 1)
             if shortest is None:
                 continue
             best = 1 + shortest if best is None else min(best, 1 + shortest)
             yield action, 1 + shortest, (uncovered & grid.window[cell]).bit_count()
+
+    def _shortest(self, cell: int, uncovered: int, passable: int, moves: int, limit: int | None) -> int | None:
+        """Fewest simulated moves to cover ``uncovered`` from ``cell``: ``moves`` free moves, then
+        the best base policy; None when every way takes more than ``limit``."""
+        if moves == 0 or not uncovered:
+            shortest = None
+            for policy in self.base_policies:
+                cost = policy.cost(cell, uncovered, passable, limit)
+                if cost is not None:
+                    shortest = limit = cost
+            return shortest
+        shortest = None
+        for neighbour in self.grid.neighbour[cell]:
+            if neighbour is None or not (passable >> neighbour) & 1 or (limit is not None and limit < 1):
+                continue  # off the grid (a wasted move), a known obstacle, or no move left under the limit
+            cost = self._shortest(neighbour, uncovered & ~self.grid.window[neighbour], passable, moves - 1,
+                                  None if limit is None else limit - 1)
+            if cost is not None:
+                shortest = 1 + cost
+                limit = shortest
+        return shortest
 
 
 def _landing(grid: BitGrid, robot: RobotMap, action: int) -> int:

@@ -154,6 +154,7 @@ def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_tr
         (["--init", "models/paper-ppo-500k.zip"], "not a MaskablePPO policy on the egocentric observation"),
         (["--init", "models/egocentric-maskable.zip", "--set", "ent_coef=0.1"], "cannot change the policy of --init"),
         (["--init", "no/such.zip"], "no/such.zip is not a readable checkpoint zip"),
+        (["--lookahead", "4"], "argument --lookahead: invalid choice: 4 (choose from 1, 2, 3)"),
     ],
 )
 def test_covrl_imitate_refuses_bad_arguments_with_a_message_naming_them(tmp_path, capfd, args, message):
@@ -172,11 +173,11 @@ def test_covrl_imitate_will_not_overwrite_a_run(tmp_path, capfd):
 
 
 def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_path):
-    # With the privileged teacher, which also runs that path end to end through a simulator.
+    # With the privileged teacher looking two moves ahead, which also runs that path end to end through a simulator.
     run = tmp_path / "run"
     process = subprocess.Popen(
         [sys.executable, "-m", "covrl", "imitate", "--steps", "100000", "--rounds", "50", "--n-envs", "8",
-         "--epochs", "1", "--seed", "0", "--teacher", "privileged", "--out", str(run)],
+         "--epochs", "1", "--seed", "0", "--teacher", "privileged", "--lookahead", "2", "--out", str(run)],
         cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as from a terminal
     )  # fmt: skip
@@ -196,6 +197,7 @@ def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_
     assert len(settings["imitation"]["history"]) >= 1 and model.num_timesteps >= 2000  # rounds of 2000 steps
     # The privileged teacher read each episode's layout from the simulator's reset blocks.
     assert settings["imitation"]["teacher"] == "privileged" and settings["imitation"]["history"][0]["success"] > 0.9
+    assert settings["imitation"]["lookahead"] == 2
 
 
 def test_the_shipped_imitation_planners_rounds_plot_as_one_line_per_run(tmp_path):
@@ -232,3 +234,20 @@ def test_the_privileged_teacher_plans_on_the_true_layout_and_needs_it():
     assert differ > 0  # obstacles the robot has not seen yet change the best moves
     with pytest.raises(ValueError, match="needs the layout of every episode"):
         privileged.best_moves(obs)
+
+
+def test_a_teacher_looking_two_moves_ahead_labels_what_that_planner_rates_best():
+    session = InProcessSession(num_envs=16, obstacles=10, observation="egocentric", seed=6, autoreset=True)
+    grid = bit_grid(9, 9)
+    planner, teacher = RolloutPlanner(grid, lookahead=2), RolloutTeacher(9, 9, lookahead=2)
+    obs = session.reset(seed=6)["obs"]
+    differ = 0
+    for _ in range(30):
+        labels = teacher.best_moves(obs)
+        position, covered, obstacles = egocentric_memory(obs, 9, 9)
+        for i in range(16):
+            robot = RobotMap.from_memory(grid, position[i], covered[i], obstacles[i])
+            assert list(np.flatnonzero(labels[i])) == planner.best_moves(robot)
+        differ += int((labels != RolloutTeacher(9, 9).best_moves(obs)).any(axis=1).sum())
+        obs = session.step(np.array([np.flatnonzero(row)[0] for row in labels]))["obs"]
+    assert differ > 0  # the deeper search rates some states differently

@@ -72,3 +72,61 @@ def test_the_planner_knows_nothing_it_has_not_sensed():
     assert seen > 0
     assert a.actions[:seen] == b.actions[:seen]
     assert a.success and b.success
+
+
+def _brute_force_best_moves(grid, robot, base_policies, lookahead):
+    """Every safe move's shortest simulated coverage with every ``lookahead``-move sequence
+    (moves onto cells not known to be obstacles) tried before each base policy, unpruned."""
+
+    def shortest(cell, uncovered, moves):
+        if moves == 0 or not uncovered:
+            return min(policy.cost(cell, uncovered, robot.passable) for policy in base_policies)
+        costs = [1 + shortest(n, uncovered & ~grid.window[n], moves - 1)
+                 for n in grid.neighbour[cell] if n is not None and (robot.passable >> n) & 1]
+        return min(costs) if costs else None
+
+    rated = {}
+    for action in robot.safe_moves():
+        cell = grid.neighbour[robot.position][action]
+        cell = robot.position if cell is None else cell
+        if cell == robot.position and not grid.window[cell] & robot.uncovered:
+            continue
+        cost = shortest(cell, robot.uncovered & ~grid.window[cell], lookahead - 1)
+        if cost is not None:
+            rated[action] = 1 + cost
+    best = min(rated.values())
+    return sorted(action for action, cost in rated.items() if cost == best)
+
+
+@pytest.mark.parametrize("lookahead", [1, 2, 3])
+def test_the_rollout_lookahead_rates_moves_as_an_unpruned_search_does(lookahead):
+    # Random robot maps on a 7 x 6 grid: some cells covered, some obstacles seen. The planner cuts
+    # its simulations short once they cannot beat the best so far; that must not change its answer.
+    from covrl.agents.planners import RolloutPlanner
+    from covrl.agents.robot_map import RobotMap
+    from covrl.rules.bitgrid import bit_grid
+
+    grid, rng = bit_grid(7, 6), np.random.default_rng(lookahead)
+    planner = RolloutPlanner(grid, lookahead=lookahead)
+    differs = 0
+    for _ in range(60):
+        obstacles = rng.random((6, 7)) < 0.15
+        covered = (rng.random((6, 7)) < 0.4) & ~obstacles
+        x, y = int(rng.integers(7)), int(rng.integers(6))
+        obstacles[y, x] = False
+        robot = RobotMap.from_memory(grid, (x, y), covered, obstacles)
+        expected = _brute_force_best_moves(grid, robot, planner.base_policies, lookahead)
+        assert planner.best_moves(robot) == expected
+        differs += expected != RolloutPlanner(grid).best_moves(robot)
+    if lookahead > 1:
+        assert differs > 0  # the deeper search does change some answers
+
+
+def test_a_rollout_lookahead_below_one_move_is_refused():
+    from covrl.agents.planners import RolloutPlanner
+    from covrl.rules.bitgrid import bit_grid
+
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="lookahead must be a whole number of moves, at least 1"):
+            RolloutPlanner(bit_grid(5, 5), lookahead=bad)
+

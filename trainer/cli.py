@@ -190,6 +190,9 @@ def _register_imitate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--symmetries", action="store_true",
                         help="with --observation local: fit every state turned or mirrored by one of the grid's eight "
                         "symmetries, drawn at random per minibatch")
+    parser.add_argument("--lookahead", type=int, choices=[1, 2, 3], default=1, metavar="MOVES",
+                        help="moves the teacher's rollout simulates before its base policy: 1 is the rollout planner "
+                        "(default); 2 plans a little shorter coverage on larger grids at several times the labelling time")
     parser.set_defaults(func=imitate_main)  # fmt: skip
 
 
@@ -252,6 +255,7 @@ def imitate_main(args: argparse.Namespace) -> int:
             density=args.density,
             floors=args.floors,
             symmetries=args.symmetries,
+            lookahead=args.lookahead,
         ),
     )
 

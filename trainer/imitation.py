@@ -105,15 +105,19 @@ class RolloutTeacher:
         robot has not seen yet too) instead of only what the observation holds. The student
         still sees only its observation: it learns which move is best on average over the
         layouts that fit what it has seen ("learning by cheating", Chen et al., 2019).
+    :param from_memory: read the map from the environment's robot memories instead of the
+        observation (observations that do not hold it, e.g. ``local``).
+    :param lookahead: the planner's moves simulated before its base policy
+        (:class:`~covrl.agents.planners.RolloutPlanner`; 1 is the ``rollout`` planner).
     """
 
-    def __init__(self, width: int, height: int, privileged: bool = False, from_memory: bool = False) -> None:
+    def __init__(self, width: int, height: int, privileged: bool = False, from_memory: bool = False,
+                 lookahead: int = 1) -> None:
         self.width, self.height = width, height
         self.privileged = privileged
-        #: read the map from the environment's robot memories (observations that do not hold it, e.g. ``local``)
         self.from_memory = from_memory
         self.grid = bit_grid(width, height)
-        self.planner = RolloutPlanner(self.grid)
+        self.planner = RolloutPlanner(self.grid, lookahead=lookahead)
 
     def best_moves(self, obs: np.ndarray, layouts: list[dict[str, Any] | None] | None = None) -> np.ndarray:
         """Boolean ``(k, 4)``: the moves the planner rates best in each of the ``k`` observations.
@@ -175,6 +179,7 @@ def run_imitation(
     density: tuple[float, float] | None = None,
     floors: list[str] | tuple[str, ...] = (),
     symmetries: bool = False,
+    lookahead: int = 1,
 ) -> ImitationResult:
     """
     Train a MaskablePPO policy by DAgger on the ``rollout`` planner (see the module docstring).
@@ -220,10 +225,15 @@ def run_imitation(
         refused by it (fewer ``n_envs``, smaller sizes, or a larger ``--max-request-work``).
     :param symmetries: fit every state in a random one of its eight rotations and reflections
         (``local`` only; see the module docstring).
+    :param lookahead: the teacher's moves simulated before its base policy (1: the ``rollout``
+        planner; 2 plans a little shorter coverage on the larger grids, at several times the
+        labelling time).
     :raises UsageError: invalid arguments, or an ``out`` that already holds a run.
     """
     if teacher_name not in TEACHERS:
         raise UsageError(f"--teacher {teacher_name!r}: choose one of {', '.join(TEACHERS)}")
+    if isinstance(lookahead, bool) or not isinstance(lookahead, int) or not 1 <= lookahead <= 3:
+        raise UsageError(f"--lookahead {lookahead!r}: expected 1, 2 or 3 moves (each more costs up to 4x the labelling time)")
     if not 0 <= noise <= 1:
         raise UsageError(f"--noise {noise}: expected a probability in [0, 1]")
     if steps < 1 or rounds < 1 or n_envs < 1 or epochs < 1 or batch_size < 1 or learning_rate <= 0:
@@ -284,7 +294,7 @@ def run_imitation(
                  "batch_size": batch_size, "learning_rate": learning_rate,
                  "init": None if init is None else str(init), "sample": sample,
                  "sizes": list(sizes), "density": None if density is None else list(density),
-                 "floors": list(floors), "symmetries": symmetries}  # fmt: skip
+                 "floors": list(floors), "symmetries": symmetries, "lookahead": lookahead}  # fmt: skip
     if start_from:
         imitation["before"] = start_from.get("imitation")
     settings: dict[str, Any] = {
@@ -322,7 +332,8 @@ def run_imitation(
         started_at = int(model.num_timesteps) if init is not None else 0
         settings["total_steps"] = started_at + steps
         teachers = [
-            RolloutTeacher(int(kwargs["width"]), int(kwargs["height"]), teacher_name == "privileged", observation == "local")
+            RolloutTeacher(int(kwargs["width"]), int(kwargs["height"]), teacher_name == "privileged", observation == "local",
+                           lookahead)
             for kwargs in world_kwargs
         ]
         quantum = QUANTUM if observation == "local" else 1.0
