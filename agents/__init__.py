@@ -7,6 +7,8 @@ and keeps the rest itself. Modules (one job each):
   the ``frontier`` and ``rollout`` planners, trained policies) and their registry;
 - :mod:`covrl.agents.planners`, :mod:`covrl.agents.robot_map`: the classical planners and the
   robot's own map (cell sets as bit masks, :mod:`covrl.rules.bitgrid`);
+- :mod:`covrl.agents.planner_pool`: the ``rollout`` planner's best moves for many robot maps, in
+  worker processes (the labels of ``covrl imitate``);
 - :mod:`covrl.agents.memory`: the robot's memory built from the paper's observation, and the
   observations computed from it (:mod:`covrl.agents.local_window`: the ``local`` one);
 - :mod:`covrl.agents.checkpoints`: saving and loading trained policies with their settings;

@@ -20,7 +20,7 @@ the state it leads to gives the rest of its own run), and usually much better.
 With a ``lookahead`` of ``k`` moves, every sequence of ``k`` moves onto cells not known to be
 obstacles is simulated before the base policy takes over, and a first move is rated by its best
 sequence. Each move more costs up to four times the planning time; on the larger grids two moves
-plan a little shorter coverage than one (the teacher of ``covrl imitate --lookahead``).
+plan a little shorter coverage than one (the teacher of ``covrl imitate --teacher-lookahead``).
 """
 
 from __future__ import annotations

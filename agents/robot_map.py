@@ -55,12 +55,17 @@ class RobotMap:
         :param covered: boolean grid ``(height, width)``, indexed ``[y, x]``.
         :param obstacles: boolean grid ``(height, width)``, indexed ``[y, x]``.
         """
+        return cls.from_masks(grid, grid.cell(int(position[0]), int(position[1])), grid.mask_of(covered), grid.mask_of(obstacles))
+
+    @classmethod
+    def from_masks(cls, grid: BitGrid, position: int, covered: int, obstacles: int) -> "RobotMap":
+        """:meth:`from_memory` with the robot's cell as a bit index and the cell sets as bit masks of ``grid``."""
         robot = cls.__new__(cls)
         robot.grid = grid
-        robot.position = grid.cell(int(position[0]), int(position[1]))
-        robot.covered = grid.mask_of(covered)
-        robot.obstacles = grid.mask_of(obstacles)
-        robot.free = robot.covered | 1 << robot.position
+        robot.position = position
+        robot.covered = covered
+        robot.obstacles = obstacles
+        robot.free = covered | 1 << position
         return robot
 
     def moved(self, position: Sequence[int], rays: Sequence[float]) -> None:

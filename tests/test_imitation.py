@@ -16,7 +16,7 @@ from covrl.agents.planners import RolloutPlanner
 from covrl.agents.robot_map import RobotMap
 from covrl.rules.observation import egocentric_memory
 from covrl.sim_server.in_process import InProcessSession
-from covrl.trainer.imitation import RolloutTeacher
+from covrl.trainer.teacher import RolloutTeacher
 
 def covrl(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "covrl", *args], cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
@@ -154,7 +154,8 @@ def test_covrl_imitate_fits_the_planner_and_writes_a_checkpoint_that_eval_and_tr
         (["--init", "models/paper-ppo-500k.zip"], "not a MaskablePPO policy on the egocentric observation"),
         (["--init", "models/egocentric-maskable.zip", "--set", "ent_coef=0.1"], "cannot change the policy of --init"),
         (["--init", "no/such.zip"], "no/such.zip is not a readable checkpoint zip"),
-        (["--lookahead", "4"], "argument --lookahead: invalid choice: 4 (choose from 1, 2, 3)"),
+        (["--teacher-lookahead", "4"], "argument --teacher-lookahead: invalid choice: 4 (choose from 1, 2, 3)"),
+        (["--teacher-processes", "-1"], "argument --teacher-processes: expected 0 or a positive integer, got '-1'"),
     ],
 )
 def test_covrl_imitate_refuses_bad_arguments_with_a_message_naming_them(tmp_path, capfd, args, message):
@@ -177,7 +178,7 @@ def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_
     run = tmp_path / "run"
     process = subprocess.Popen(
         [sys.executable, "-m", "covrl", "imitate", "--steps", "100000", "--rounds", "50", "--n-envs", "8",
-         "--epochs", "1", "--seed", "0", "--teacher", "privileged", "--lookahead", "2", "--out", str(run)],
+         "--epochs", "1", "--seed", "0", "--teacher", "privileged", "--teacher-lookahead", "2", "--teacher-processes", "2", "--out", str(run)],
         cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as from a terminal
     )  # fmt: skip
@@ -197,7 +198,7 @@ def test_ctrl_c_saves_the_policy_fitted_so_far_and_says_how_to_fine_tune_it(tmp_
     assert len(settings["imitation"]["history"]) >= 1 and model.num_timesteps >= 2000  # rounds of 2000 steps
     # The privileged teacher read each episode's layout from the simulator's reset blocks.
     assert settings["imitation"]["teacher"] == "privileged" and settings["imitation"]["history"][0]["success"] > 0.9
-    assert settings["imitation"]["lookahead"] == 2
+    assert settings["imitation"]["teacher_lookahead"] == 2
 
 
 def test_the_shipped_imitation_planners_rounds_plot_as_one_line_per_run(tmp_path):

@@ -130,3 +130,52 @@ def test_a_rollout_lookahead_below_one_move_is_refused():
         with pytest.raises(ValueError, match="lookahead must be a whole number of moves, at least 1"):
             RolloutPlanner(bit_grid(5, 5), lookahead=bad)
 
+
+
+def _random_robot_maps(rng, width, height, count):
+    from covrl.agents.robot_map import RobotMap
+    from covrl.rules.bitgrid import bit_grid
+
+    grid, robots = bit_grid(width, height), []
+    for _ in range(count):
+        obstacles = rng.random((height, width)) < 0.12
+        covered = (rng.random((height, width)) < 0.5) & ~obstacles
+        x, y = int(rng.integers(width)), int(rng.integers(height))
+        obstacles[y, x] = False
+        robot = RobotMap.from_memory(grid, (x, y), covered, obstacles)
+        robots.append((robot.position, robot.covered, robot.obstacles))
+    return grid, robots
+
+
+def test_a_planner_pool_gives_the_moves_the_planner_gives_in_this_process():
+    from covrl.agents.planner_pool import PlannerPool, PlannerPoolError
+    from covrl.agents.planners import RolloutPlanner
+    from covrl.agents.robot_map import RobotMap
+
+    rng = np.random.default_rng(3)
+    with PlannerPool(2) as pool:
+        assert pool.processes == 2
+        for width, height, lookahead in ((9, 9, 1), (12, 7, 2), (9, 9, 2)):
+            grid, robots = _random_robot_maps(rng, width, height, 25)
+            planner = RolloutPlanner(grid, lookahead=lookahead)
+            collect = pool.submit(width, height, lookahead, robots)
+            with pytest.raises(RuntimeError, match="collect the previous submission"):
+                pool.submit(width, height, lookahead, robots)
+            assert collect() == [planner.best_moves(RobotMap.from_masks(grid, *robot)) for robot in robots]
+        # A request the planner cannot answer comes back as an error naming the worker's failure,
+        # and the worker goes on serving.
+        collect = pool.submit(9, 9, 0, robots[:3])
+        with pytest.raises(RuntimeError, match="(?s)planner worker 0 failed:.*lookahead must be a whole number"):
+            collect()
+        grid, robots = _random_robot_maps(rng, 9, 9, 4)
+        assert pool.submit(9, 9, 1, robots)() == [RolloutPlanner(grid).best_moves(RobotMap.from_masks(grid, *r)) for r in robots]
+    with pytest.raises(RuntimeError, match="the planner pool is closed"):
+        pool.submit(9, 9, 1, robots)
+    # A worker that dies is reported, by the next submission or by its collection.
+    with PlannerPool(2) as pool:
+        pool._workers[1].kill()
+        pool._workers[1].join(5)
+        with pytest.raises(PlannerPoolError, match="planner worker 1 ended unexpectedly"):
+            pool.submit(9, 9, 1, robots)()
+    with pytest.raises(ValueError, match="processes must be a positive whole number"):
+        PlannerPool(0)

@@ -27,6 +27,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    """0 or a positive integer (see :func:`_positive_int`)."""
+    if text.strip() == "0":
+        return 0
+    try:
+        return _positive_int(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected 0 or a positive integer, got {text!r}") from None
+
+
 def _grid_size(text: str) -> int:
     """A grid side in cells, 2..64 (PROTOCOL.md 4.2)."""
     try:
@@ -190,9 +200,12 @@ def _register_imitate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--symmetries", action="store_true",
                         help="with --observation local: fit every state turned or mirrored by one of the grid's eight "
                         "symmetries, drawn at random per minibatch")
-    parser.add_argument("--lookahead", type=int, choices=[1, 2, 3], default=1, metavar="MOVES",
+    parser.add_argument("--teacher-lookahead", type=int, choices=[1, 2, 3], default=1, metavar="MOVES",
                         help="moves the teacher's rollout simulates before its base policy: 1 is the rollout planner "
                         "(default); 2 plans a little shorter coverage on larger grids at several times the labelling time")
+    parser.add_argument("--teacher-processes", type=_non_negative_int, default=0, metavar="N",
+                        help="worker processes the teacher plans in while the environments step (default 0: in this "
+                        "process); the labels are the same, labelling is most of a round's time")
     parser.set_defaults(func=imitate_main)  # fmt: skip
 
 
@@ -255,7 +268,8 @@ def imitate_main(args: argparse.Namespace) -> int:
             density=args.density,
             floors=args.floors,
             symmetries=args.symmetries,
-            lookahead=args.lookahead,
+            teacher_lookahead=args.teacher_lookahead,
+            teacher_processes=args.teacher_processes,
         ),
     )
 
@@ -265,6 +279,7 @@ def _exit_code(command: str, run: Callable[[], object]) -> int:
 
     :return: 0 done, 2 an error the user can act on, 130 interrupted.
     """
+    from covrl.agents.planner_pool import PlannerPoolError
     from covrl.protocol.errors import ProtocolError
     from covrl.trainer.hyperparams import HyperparamError
     from covrl.protocol.local import SimulatorStartError
@@ -278,7 +293,7 @@ def _exit_code(command: str, run: Callable[[], object]) -> int:
     except ProtocolError as exc:  # unreachable, version_mismatch, invalid_settings, ...
         print(f"covrl {command}: error: {exc.message}", file=sys.stderr)
         return 2
-    except (UsageError, HyperparamError, SimulatorStartError, ValueError) as exc:
+    except (UsageError, HyperparamError, SimulatorStartError, PlannerPoolError, ValueError) as exc:
         print(f"covrl {command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

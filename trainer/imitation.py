@@ -46,18 +46,15 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from covrl.rules.bitgrid import bit_grid
 from covrl.agents.checkpoints import algorithm_class, read_settings, save_checkpoint
 from covrl.agents.local_window import QUANTUM
 from covrl.agents.memory import SIZE_FREE_OBSERVATIONS
-from covrl.agents.planners import RolloutPlanner
-from covrl.agents.robot_map import RobotMap
+from covrl.agents.planner_pool import PlannerPool, PlannerPoolError
 from covrl.protocol.errors import ProtocolError
 from covrl.protocol.version import PROTOCOL_VERSION
 from covrl.rules.files import write_atomic
 from covrl.rules.floors import LAYOUTS as FLOOR_LAYOUTS
 from covrl.rules.floors import training_floors
-from covrl.rules.observation import egocentric_memory
 from covrl.trainer.hyperparams import model_kwargs, resolve_hyperparams
 from covrl.trainer.remote_env import Obstacles, env_settings
 from covrl.agents.torch_settings import configure_torch
@@ -65,10 +62,10 @@ from covrl.trainer.errors import TrainingStopped, UsageError
 from covrl.trainer.simulators import Endpoints, open_simulators
 from covrl.trainer.stopping import raise_if_stop_requested
 from covrl.trainer.symmetries import local_symmetries
+from covrl.trainer.teacher import TEACHERS, RolloutTeacher
 from covrl.trainer.train import check_not_env_settings, default_run_dir, load_on, make_run_dir
 
 
-TEACHERS = ("rollout", "privileged")
 # A state seen again (the student looping through it) weighs up to this many times one seen once.
 REPEAT_WEIGHT = 4.0
 # Layouts a floor session deals in turn (drawn once per run, from the run's seed).
@@ -94,62 +91,6 @@ class ImitationResult:
     num_timesteps: int
     wall_time: float
     rounds: list[dict[str, float]]
-
-
-class RolloutTeacher:
-    """The ``rollout`` planner, reading its map out of ``egocentric`` observations.
-
-    :param width: grid width in cells.
-    :param height: grid height in cells.
-    :param privileged: give the planner the true layout of each episode (the obstacles the
-        robot has not seen yet too) instead of only what the observation holds. The student
-        still sees only its observation: it learns which move is best on average over the
-        layouts that fit what it has seen ("learning by cheating", Chen et al., 2019).
-    :param from_memory: read the map from the environment's robot memories instead of the
-        observation (observations that do not hold it, e.g. ``local``).
-    :param lookahead: the planner's moves simulated before its base policy
-        (:class:`~covrl.agents.planners.RolloutPlanner`; 1 is the ``rollout`` planner).
-    """
-
-    def __init__(self, width: int, height: int, privileged: bool = False, from_memory: bool = False,
-                 lookahead: int = 1) -> None:
-        self.width, self.height = width, height
-        self.privileged = privileged
-        self.from_memory = from_memory
-        self.grid = bit_grid(width, height)
-        self.planner = RolloutPlanner(self.grid, lookahead=lookahead)
-
-    def best_moves(self, obs: np.ndarray, layouts: list[dict[str, Any] | None] | None = None) -> np.ndarray:
-        """Boolean ``(k, 4)``: the moves the planner rates best in each of the ``k`` observations.
-
-        :param layouts: the Scenario map of each observation's episode (needed when privileged).
-        """
-        position, covered, obstacles = egocentric_memory(obs, self.width, self.height)
-        return self.best_moves_on(position, covered, obstacles, layouts)
-
-    def label(self, env: Any, obs: np.ndarray) -> np.ndarray:
-        """The best moves in ``env``'s current states, read from ``obs`` or from its robots' memories (``from_memory``)."""
-        if not self.from_memory:
-            return self.best_moves(obs, env.scenarios)
-        memory = env.memory  # a trainer.vec_env.RobotMemoryVecEnv's
-        return self.best_moves_on(memory.position, memory.covered_grid, memory.seen_obstacles, env.scenarios)
-
-    def best_moves_on(
-        self, position: np.ndarray, covered: np.ndarray, obstacles: np.ndarray, layouts: list[dict[str, Any] | None] | None = None
-    ) -> np.ndarray:
-        """:meth:`best_moves` on robot maps: cells ``(k, 2)``, covered cells and seen obstacles ``(k, height, width)``."""
-        if self.privileged:
-            if layouts is None or any(layout is None for layout in layouts):
-                raise ValueError("a privileged teacher needs the layout of every episode")
-            obstacles = np.zeros_like(obstacles)
-            for i, layout in enumerate(layouts):
-                for x, y in layout["obstacles"]:
-                    obstacles[i, y, x] = True
-        labels = np.zeros((len(position), 4), dtype=bool)
-        for i in range(len(position)):
-            robot = RobotMap.from_memory(self.grid, position[i], covered[i], obstacles[i])
-            labels[i, self.planner.best_moves(robot)] = True
-        return labels
 
 
 def run_imitation(
@@ -179,7 +120,8 @@ def run_imitation(
     density: tuple[float, float] | None = None,
     floors: list[str] | tuple[str, ...] = (),
     symmetries: bool = False,
-    lookahead: int = 1,
+    teacher_lookahead: int = 1,
+    teacher_processes: int = 0,
 ) -> ImitationResult:
     """
     Train a MaskablePPO policy by DAgger on the ``rollout`` planner (see the module docstring).
@@ -225,15 +167,19 @@ def run_imitation(
         refused by it (fewer ``n_envs``, smaller sizes, or a larger ``--max-request-work``).
     :param symmetries: fit every state in a random one of its eight rotations and reflections
         (``local`` only; see the module docstring).
-    :param lookahead: the teacher's moves simulated before its base policy (1: the ``rollout``
+    :param teacher_lookahead: the teacher's moves simulated before its base policy (1: the ``rollout``
         planner; 2 plans a little shorter coverage on the larger grids, at several times the
         labelling time).
+    :param teacher_processes: worker processes the teacher plans in while the environments step
+        (:class:`~covrl.agents.planner_pool.PlannerPool`; 0: in this process). The labels are the same.
     :raises UsageError: invalid arguments, or an ``out`` that already holds a run.
     """
     if teacher_name not in TEACHERS:
         raise UsageError(f"--teacher {teacher_name!r}: choose one of {', '.join(TEACHERS)}")
-    if isinstance(lookahead, bool) or not isinstance(lookahead, int) or not 1 <= lookahead <= 3:
-        raise UsageError(f"--lookahead {lookahead!r}: expected 1, 2 or 3 moves (each more costs up to 4x the labelling time)")
+    if isinstance(teacher_lookahead, bool) or not isinstance(teacher_lookahead, int) or not 1 <= teacher_lookahead <= 3:
+        raise UsageError(f"--teacher-lookahead {teacher_lookahead!r}: expected 1, 2 or 3 moves (each more costs up to 4x the labelling time)")
+    if isinstance(teacher_processes, bool) or not isinstance(teacher_processes, int) or teacher_processes < 0:
+        raise UsageError(f"--teacher-processes {teacher_processes!r}: expected 0 (plan in this process) or more worker processes")
     if not 0 <= noise <= 1:
         raise UsageError(f"--noise {noise}: expected a probability in [0, 1]")
     if steps < 1 or rounds < 1 or n_envs < 1 or epochs < 1 or batch_size < 1 or learning_rate <= 0:
@@ -294,7 +240,8 @@ def run_imitation(
                  "batch_size": batch_size, "learning_rate": learning_rate,
                  "init": None if init is None else str(init), "sample": sample,
                  "sizes": list(sizes), "density": None if density is None else list(density),
-                 "floors": list(floors), "symmetries": symmetries, "lookahead": lookahead}  # fmt: skip
+                 "floors": list(floors), "symmetries": symmetries, "teacher_lookahead": teacher_lookahead}  # fmt: skip
+    # (teacher_processes changes how fast the labels come, not what they are: not recorded)
     if start_from:
         imitation["before"] = start_from.get("imitation")
     settings: dict[str, Any] = {
@@ -331,9 +278,10 @@ def run_imitation(
         # Step counts go on from the checkpoint's: covrl train --resume continues from here.
         started_at = int(model.num_timesteps) if init is not None else 0
         settings["total_steps"] = started_at + steps
+        pool = stack.enter_context(PlannerPool(teacher_processes)) if teacher_processes else None
         teachers = [
             RolloutTeacher(int(kwargs["width"]), int(kwargs["height"]), teacher_name == "privileged", observation == "local",
-                           lookahead)
+                           teacher_lookahead, pool)
             for kwargs in world_kwargs
         ]
         quantum = QUANTUM if observation == "local" else 1.0
@@ -374,14 +322,19 @@ def run_imitation(
                           f"{stats['agreement']:.3f} with the teacher, {stats['new_states']:.0f} new states, "
                           f"success {stats['success']:.3f}, length {stats['length']:.1f}; "
                           f"{time.time() - started:.0f} s", flush=True)  # fmt: skip
-            except (KeyboardInterrupt, ProtocolError) as exc:
+            except (KeyboardInterrupt, ProtocolError, PlannerPoolError) as exc:
                 if not history:
                     raise
                 # The policy as fitted so far is kept; the states of an unfinished round are not.
                 saved = save(f"imitation_{played}_steps")
                 command = f"covrl train --resume {saved} --steps N"
-                lost = isinstance(exc, ProtocolError)
-                what = f"simulator lost ({exc})" if lost else "interrupted"
+                lost = not isinstance(exc, KeyboardInterrupt)
+                if isinstance(exc, ProtocolError):
+                    what = f"simulator lost ({exc})"
+                elif lost:
+                    what = f"teacher's planner lost ({exc})"
+                else:
+                    what = "interrupted"
                 raise TrainingStopped(
                     "lost" if lost else "interrupted",
                     f"{what} after round {len(history)} of {rounds}; the policy as fitted so far is saved "
@@ -448,14 +401,17 @@ def _play(
     trace: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     for _ in range(length):
         masks = env.action_masks()
-        labels = teacher.label(env, obs)
+        pending = teacher.submit(env, obs)
         if student is None:
+            labels = pending()
             choices = np.where((rng.random(n) < noise)[:, None], masks, labels)
             actions = np.array([rng.choice(np.flatnonzero(row)) for row in choices])
-        else:
+            next_obs, rewards, dones, infos = env.step(actions)
+        else:  # the student needs no labels to move: the teacher plans (in its pool, if any) while the step runs
             actions = student(obs, masks)
+            next_obs, rewards, dones, infos = env.step(actions)
+            labels = pending()
         agreed += int(labels[np.arange(n), actions].sum())
-        next_obs, rewards, dones, infos = env.step(actions)
         trace.append((fit.encode(obs), masks, labels, rewards.astype(np.float32), dones))
         for info in (info for info, done in zip(infos, dones) if done):
             successes.append(float(info.get("is_success", False)))
