@@ -1,4 +1,4 @@
-"""``covrl bench [sim|channel|train|gym|update|exp1|all] [--json] [--out FILE] [--quick]``.
+"""``covrl bench [sim|channel|train|gym|update|teacher|exp1|all] [--json] [--out FILE] [--quick]``.
 
 Runs the suites in one process (starting the simulator and echo processes it needs), then
 prints the Markdown report (or, with ``--json``, the raw results) and, with ``--out``, writes
@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-SUITES = ("sim", "channel", "train", "gym", "update", "exp1")
+SUITES = ("sim", "channel", "train", "gym", "update", "teacher", "exp1")
 
 
 def _suite_runner(name: str) -> Callable[[bool], list[dict[str, Any]]]:
@@ -28,6 +28,8 @@ def _suite_runner(name: str) -> Callable[[bool], list[dict[str, Any]]]:
         from covrl.benchmarks.gym_api import run
     elif name == "update":
         from covrl.benchmarks.update import run
+    elif name == "teacher":
+        from covrl.benchmarks.teacher import run
     elif name == "exp1":
         from covrl.benchmarks.exp1 import run
     else:
@@ -45,7 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="benchmark the simulator, the Zenoh channel, PPO training and the gymnasium vector env",
         description="Measure simulator steps/s, Zenoh step latency against a raw echo, and SB3 PPO "
         "frames per second remote versus in-process, and env-steps/s of gymnasium.make_vec against SB3's "
-        "RemoteVecEnv, and the wall time of the paper's Exp 1 (PPO, 500k steps) through Zenoh and in-process "
+        "RemoteVecEnv, the imitation teacher's labelling in this process and in worker processes, and the wall time of the paper's Exp 1 (PPO, 500k steps) through Zenoh and in-process "
         "(the longest suite: minutes); print a Markdown report or JSON.",
     )
     parser.add_argument("suite", nargs="?", choices=(*SUITES, "all"), default="all", help="what to measure (default: all)")

@@ -203,6 +203,24 @@ def _update(rows: list[dict[str, Any]]) -> list[str]:
     ]
 
 
+def _teacher(rows: list[dict[str, Any]]) -> list[str]:
+    body = [[str(r["lookahead"]), "this process" if r["processes"] == 0 else str(r["processes"]), f"{r['ms_per_state']:.2f}",
+             _ratio(r["speedup"])] for r in rows]  # fmt: skip
+    return [
+        "## The imitation teacher's labelling",
+        "",
+        f"The `rollout` planner rating every move of {rows[0]['states']:,} states recorded on random 16 x 16 and "
+        "24 x 24 layouts (`benchmarks/teacher.py`), robot after robot as a `covrl imitate` round labels them: in "
+        "this process, and in a pool of worker processes (`agents/planner_pool.py`, `covrl imitate "
+        "--teacher-processes`), looking one move (`rollout`) or two moves (`--teacher-lookahead 2`) ahead; the "
+        f"same labels every way. Medians over {rows[0]['repeats']} repeats; the speed-up is against one move in this "
+        "process. The pool also plans while the caller steps its environments, which this table leaves out.",
+        "",
+        *_table(["moves ahead", "processes", "ms per state", "speed-up"], body),
+        "",
+    ]
+
+
 def _exp1(rows: list[dict[str, Any]]) -> list[str]:
     row = rows[0]
     update = "the minibatch step compiled, once before timing" if row["compiled"] else "SB3's own update"
@@ -240,7 +258,7 @@ def render(results: dict[str, Any]) -> str:
         lines += ["**Quick run**: short loops, smoke-test numbers only.", ""]
     lines += _machine(results) + _targets(results)
     suites = results["suites"]
-    for name, section in (("sim", _sim), ("channel", _channel), ("train", _train), ("gym", _gym), ("update", _update), ("exp1", _exp1)):
+    for name, section in (("sim", _sim), ("channel", _channel), ("train", _train), ("gym", _gym), ("update", _update), ("teacher", _teacher), ("exp1", _exp1)):
         if suites.get(name):
             lines += section(suites[name])
     if PROFILE_NOTES.exists():

@@ -89,3 +89,18 @@ def test_exp1_suite_json_and_report(tmp_path: Path) -> None:
     markdown = out.read_text()
     assert "## The paper's Exp 1, whole" in markdown and "one environment, 128 steps" in markdown
     assert "| through Zenoh, lookahead |" in markdown and "| in-process |" in markdown
+
+
+def test_teacher_suite_json_and_report(tmp_path: Path) -> None:
+    out = tmp_path / "bench.md"
+    command = [sys.executable, "-m", "covrl", "bench", "teacher", "--quick", "--json", "--out", str(out)]
+    done = subprocess.run(command, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr  # the suite itself fails when a pool labels differently
+    results = json.loads(done.stdout)
+    assert results["command"] == "covrl bench teacher --quick --out bench.md" and list(results["suites"]) == ["teacher"]
+    rows = results["suites"]["teacher"]
+    assert [(r["lookahead"], r["processes"]) for r in rows] == [(1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2)]
+    assert all(r["states"] == 2 * 16 * 4 and r["ms_per_state"] > 0 for r in rows)  # quick: 4 steps of 16 robots per size
+    assert rows[0]["speedup"] == pytest.approx(1.0)
+    markdown = out.read_text()
+    assert "## The imitation teacher's labelling" in markdown and "| 2 | this process |" in markdown
