@@ -69,7 +69,7 @@ class PlannerPool:
             :meth:`RolloutPlanner.best_moves <covrl.agents.planners.RolloutPlanner.best_moves>` gives.
         :raises RuntimeError: a submission is still waiting to be collected, or the pool is closed.
         :raises PlannerPoolError: a worker has ended (the returned function raises it too when a
-            worker fails on the request or ends before answering).
+            worker fails on the request or ends before answering); a pool that lost a worker is closed.
         """
         if self._pending:
             raise RuntimeError("collect the previous submission's moves before submitting more")
@@ -80,14 +80,17 @@ class PlannerPool:
             try:
                 pipe.send((width, height, lookahead, robots[k::n]))
             except (BrokenPipeError, OSError):
-                for earlier in range(k):  # take back the answers of the workers that got their share
-                    self._receive(earlier)
-                raise self._ended(k) from None
+                error = self._ended(k)
+                self.close()  # a worker is gone: the pool cannot answer whole batches any more
+                raise error from None
         self._pending = True
 
         def collect() -> list[list[int]]:
             try:
                 answers = [self._receive(k) for k in range(n)]  # every worker's, so that no answer is left behind
+            except PlannerPoolError:
+                self.close()  # a worker is gone: the others' answers could not be matched to batches any more
+                raise
             finally:
                 self._pending = False
             for k, (kind, payload) in enumerate(answers):

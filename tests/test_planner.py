@@ -177,5 +177,7 @@ def test_a_planner_pool_gives_the_moves_the_planner_gives_in_this_process():
         pool._workers[1].join(5)
         with pytest.raises(PlannerPoolError, match="planner worker 1 ended unexpectedly"):
             pool.submit(9, 9, 1, robots)()
+        with pytest.raises(RuntimeError, match="the planner pool is closed"):  # no half-answered batches after that
+            pool.submit(9, 9, 1, robots)
     with pytest.raises(ValueError, match="processes must be a positive whole number"):
         PlannerPool(0)
