@@ -36,7 +36,8 @@ def _states(size: int, obstacles: int, steps: int) -> list[list[tuple[int, int, 
     """Per step, the robot maps (:data:`~covrl.agents.planner_pool.Masks`) of ``ROBOTS`` robots following the two-move planner."""
     session = InProcessSession(num_envs=ROBOTS, obstacles=obstacles, observation="egocentric", seed=size,
                                autoreset=True, width=size, height=size)  # fmt: skip
-    grid, planner = bit_grid(size, size), RolloutPlanner(bit_grid(size, size), lookahead=2)
+    grid = bit_grid(size, size)
+    planner = RolloutPlanner(grid, lookahead=2)
     obs = session.reset(seed=size)["obs"]
     batches = []
     for _ in range(steps):
@@ -80,23 +81,19 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
     ways = [(lookahead, processes) for lookahead in (1, 2) for processes in (0, 1, 2)]
     seconds: dict[tuple[int, int], list[float]] = {way: [] for way in ways}
     answers: dict[tuple[int, int], list] = {}
-    pools = {processes: _fresh_pool(processes) for processes in (1, 2)}
-    try:
-        for _ in range(repeats):
-            for lookahead, processes in ways:
-                total, labels = 0.0, []
-                for size, batches in recorded.items():
-                    if processes:  # fresh planner memos, as in this process: new workers, started before timing
-                        pools[processes].close()
-                        pools[processes] = _fresh_pool(processes)
-                    spent, got = _label(batches, size, lookahead, pools.get(processes))
-                    total += spent
-                    labels.append(got)
-                seconds[(lookahead, processes)].append(total)
-                answers.setdefault((lookahead, processes), labels)
-    finally:
-        for pool in pools.values():
-            pool.close()
+    for _ in range(repeats):
+        for lookahead, processes in ways:
+            total, labels = 0.0, []
+            for size, batches in recorded.items():
+                if processes:  # fresh planner memos, as in this process: new workers, started before timing
+                    with _fresh_pool(processes) as pool:
+                        spent, got = _label(batches, size, lookahead, pool)
+                else:
+                    spent, got = _label(batches, size, lookahead, None)
+                total += spent
+                labels.append(got)
+            seconds[(lookahead, processes)].append(total)
+            answers.setdefault((lookahead, processes), labels)
     for lookahead, processes in ways:
         if answers[(lookahead, processes)] != answers[(lookahead, 0)]:
             raise AssertionError(f"the pool of {processes} labelled differently from this process (lookahead {lookahead})")

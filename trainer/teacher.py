@@ -76,16 +76,10 @@ class RolloutTeacher:
             position, covered, obstacles = memory.position, memory.covered_grid, memory.seen_obstacles
         return self.submit_on(position, covered, obstacles, env.scenarios)
 
-    def best_moves_on(
-        self, position: np.ndarray, covered: np.ndarray, obstacles: np.ndarray, layouts: list[dict[str, Any] | None] | None = None
-    ) -> np.ndarray:
-        """:meth:`best_moves` on robot maps: cells ``(k, 2)``, covered cells and seen obstacles ``(k, height, width)``."""
-        return self.submit_on(position, covered, obstacles, layouts)()
-
     def submit_on(
         self, position: np.ndarray, covered: np.ndarray, obstacles: np.ndarray, layouts: list[dict[str, Any] | None] | None = None
     ) -> Callable[[], np.ndarray]:
-        """:meth:`submit` on robot maps (see :meth:`best_moves_on`)."""
+        """:meth:`submit` on robot maps: cells ``(k, 2)``, covered cells and seen obstacles ``(k, height, width)``."""
         if self.privileged:
             if layouts is None or any(layout is None for layout in layouts):
                 raise ValueError("a privileged teacher needs the layout of every episode")
@@ -97,16 +91,14 @@ class RolloutTeacher:
         robots = [(grid.cell(int(position[i][0]), int(position[i][1])), grid.mask_of(covered[i]), grid.mask_of(obstacles[i]))
                   for i in range(len(position))]  # fmt: skip
         if self.pool is not None:
-            pending = self.pool.submit(self.width, self.height, self.planner.lookahead, robots)
+            collect = self.pool.submit(self.width, self.height, self.planner.lookahead, robots)
         else:
             moves = [self.planner.best_moves(RobotMap.from_masks(grid, *robot)) for robot in robots]
-
-            def pending() -> list[list[int]]:
-                return moves
+            collect = lambda: moves  # noqa: E731 - already computed
 
         def labels() -> np.ndarray:
             out = np.zeros((len(robots), 4), dtype=bool)
-            for i, best in enumerate(pending()):
+            for i, best in enumerate(collect()):
                 out[i, best] = True
             return out
 
