@@ -186,10 +186,12 @@ def test_covrl_imitate_on_two_grid_sizes_gives_a_policy_covrl_eval_runs_on_a_16_
 def test_covrl_imitate_with_floors_plays_rooms_and_aisles_beside_random_layouts(tmp_path):
     run = tmp_path / "floors"
     done = covrl("imitate", "--observation", "local", "--sizes", "9", "--floors", "rooms,aisles", "--steps", "4800",
-                 "--rounds", "2", "--n-envs", "16", "--epochs", "1", "--seed", "0", "--out", str(run))  # fmt: skip
+                 "--rounds", "2", "--n-envs", "16", "--epochs", "1", "--seed", "0", "--out", str(run),
+                 "--teacher-lookahead", "2", "--floor-teacher-lookahead", "1")  # fmt: skip
     assert done.returncode == 0, done.stderr
     settings = read_settings(run / "model.zip")
     assert settings["imitation"]["floors"] == ["rooms", "aisles"]
+    assert (settings["imitation"]["teacher_lookahead"], settings["imitation"]["floor_teacher_lookahead"]) == (2, 1)
     first = settings["imitation"]["history"][0]
     # The teacher's round: three worlds of 16 environments, each covering its own layouts (a world
     # where no episode ended has a NaN success, which fails too).
@@ -200,6 +202,7 @@ def test_covrl_imitate_with_floors_plays_rooms_and_aisles_beside_random_layouts(
 @pytest.mark.parametrize("args, message", [
     (["--floors", "rooms"], "--floors needs --sizes"),
     (["--sizes", "9", "--floors", "rooms,hall"], "--floors 'hall'"),
+    (["--sizes", "9", "--floor-teacher-lookahead", "2"], "--floor-teacher-lookahead needs --floors"),
 ])  # fmt: skip
 def test_covrl_imitate_refuses_floors_it_cannot_draw(tmp_path, args, message):
     done = covrl("imitate", "--observation", "local", *args, "--out", str(tmp_path / "run"), timeout=60)

@@ -203,6 +203,9 @@ def _register_imitate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--teacher-lookahead", type=int, choices=[1, 2, 3], default=1, metavar="MOVES",
                         help="moves the teacher's rollout simulates before its base policy: 1 is the rollout planner "
                         "(default); 2 plans a little shorter coverage on larger grids at several times the labelling time")
+    parser.add_argument("--floor-teacher-lookahead", type=int, choices=[1, 2, 3], metavar="MOVES",
+                        help="with --floors: the teacher's lookahead on the floor sessions only (default: "
+                        "--teacher-lookahead's), e.g. 1 with --teacher-lookahead 2, which plans no shorter in rooms")
     parser.add_argument("--teacher-processes", type=_non_negative_int, default=0, metavar="N",
                         help="worker processes the teacher plans in while the environments step (default 0: in this "
                         "process); the labels are the same, labelling is most of a round's time")
@@ -270,6 +273,7 @@ def imitate_main(args: argparse.Namespace) -> int:
             symmetries=args.symmetries,
             teacher_lookahead=args.teacher_lookahead,
             teacher_processes=args.teacher_processes,
+            floor_teacher_lookahead=args.floor_teacher_lookahead,
         ),
     )
 

@@ -122,6 +122,7 @@ def run_imitation(
     symmetries: bool = False,
     teacher_lookahead: int = 1,
     teacher_processes: int = 0,
+    floor_teacher_lookahead: int | None = None,
 ) -> ImitationResult:
     """
     Train a MaskablePPO policy by DAgger on the ``rollout`` planner (see the module docstring).
@@ -172,12 +173,18 @@ def run_imitation(
         labelling time).
     :param teacher_processes: worker processes the teacher plans in while the environments step
         (:class:`~covrl.agents.planner_pool.PlannerPool`; 0: in this process). The labels are the same.
+    :param floor_teacher_lookahead: with ``floors``, the teacher's lookahead on the floor sessions
+        (``None``: ``teacher_lookahead``), e.g. 1 where looking two moves ahead plans no shorter.
     :raises UsageError: invalid arguments, or an ``out`` that already holds a run.
     """
     if teacher_name not in TEACHERS:
         raise UsageError(f"--teacher {teacher_name!r}: choose one of {', '.join(TEACHERS)}")
-    if isinstance(teacher_lookahead, bool) or not isinstance(teacher_lookahead, int) or not 1 <= teacher_lookahead <= 3:
-        raise UsageError(f"--teacher-lookahead {teacher_lookahead!r}: expected 1, 2 or 3 moves (each more costs up to 4x the labelling time)")
+    for option, moves in (("--teacher-lookahead", teacher_lookahead), ("--floor-teacher-lookahead", floor_teacher_lookahead)):
+        if moves is not None and (isinstance(moves, bool) or not isinstance(moves, int) or not 1 <= moves <= 3):
+            raise UsageError(f"{option} {moves!r}: expected 1, 2 or 3 moves (each more costs up to 4x the labelling time)")
+    if floor_teacher_lookahead is not None and not floors:
+        raise UsageError("--floor-teacher-lookahead needs --floors: it sets the teacher's lookahead on the floor sessions")
+    floor_teacher_lookahead = teacher_lookahead if floor_teacher_lookahead is None else floor_teacher_lookahead
     if isinstance(teacher_processes, bool) or not isinstance(teacher_processes, int) or teacher_processes < 0:
         raise UsageError(f"--teacher-processes {teacher_processes!r}: expected 0 (plan in this process) or more worker processes")
     if not 0 <= noise <= 1:
@@ -240,7 +247,8 @@ def run_imitation(
                  "batch_size": batch_size, "learning_rate": learning_rate,
                  "init": None if init is None else str(init), "sample": sample,
                  "sizes": list(sizes), "density": None if density is None else list(density),
-                 "floors": list(floors), "symmetries": symmetries, "teacher_lookahead": teacher_lookahead}  # fmt: skip
+                 "floors": list(floors), "symmetries": symmetries, "teacher_lookahead": teacher_lookahead,
+                 "floor_teacher_lookahead": floor_teacher_lookahead if floors else None}  # fmt: skip
     # (teacher_processes changes how fast the labels come, not what they are: not recorded)
     if start_from:
         imitation["before"] = start_from.get("imitation")
@@ -279,10 +287,11 @@ def run_imitation(
         started_at = int(model.num_timesteps) if init is not None else 0
         settings["total_steps"] = started_at + steps
         pool = stack.enter_context(PlannerPool(teacher_processes)) if teacher_processes else None
+        # world_kwargs holds the random layouts' sessions (one per size) first, then the floors'.
         teachers = [
             RolloutTeacher(int(kwargs["width"]), int(kwargs["height"]), teacher_name == "privileged", observation == "local",
-                           teacher_lookahead, pool)
-            for kwargs in world_kwargs
+                           teacher_lookahead if number < max(1, len(sizes)) else floor_teacher_lookahead, pool)
+            for number, kwargs in enumerate(world_kwargs)
         ]
         quantum = QUANTUM if observation == "local" else 1.0
         fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed, quantum,
