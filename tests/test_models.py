@@ -76,3 +76,15 @@ def test_the_symmetric_floor_planner_covers_rooms_within_a_third_more_steps_than
     assert all(e.success and not e.collided for e in episodes)
     planner = evaluate(lambda s: InProcessSession(**s), make_agent("rollout"), scenarios, num_envs=8).episodes
     assert sum(e.steps for e in episodes) <= 1.3 * sum(e.steps for e in planner)
+
+
+def test_the_lookahead_floor_planner_with_the_revisit_rule_covers_random_16_by_16_layouts_about_as_fast_as_rollout():
+    # models/README.md: with the revisit rule 100% / 94.57 steps over the 100 layouts of 16 x 16 with
+    # 16 obstacles (1.004x rollout's 94.16; seed 0, 32 at a time). On the first 8, played together,
+    # 752 steps in all against rollout's 748; sampled, without the rule, 842 (1.13x).
+    scenarios = read_scenarios(REPO_ROOT / "scenarios" / "grid16-obstacles16-100.jsonl")[:8]
+    agent = load_model_agent(REPO_ROOT / "models" / "local-floor-planner-lookahead2.zip", seed=0, avoid_revisits=True)
+    episodes = evaluate(lambda s: InProcessSession(**s), agent, scenarios, num_envs=8).episodes
+    assert all(e.success and not e.collided for e in episodes)
+    planner = evaluate(lambda s: InProcessSession(**s), make_agent("rollout"), scenarios, num_envs=8).episodes
+    assert sum(e.steps for e in episodes) <= 1.05 * sum(e.steps for e in planner)
