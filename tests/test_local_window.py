@@ -199,6 +199,22 @@ def test_covrl_imitate_with_floors_plays_rooms_and_aisles_beside_random_layouts(
         assert first[f"success_{world}"] > 0.9, (world, first)
 
 
+def test_the_floor_teacher_lookahead_reaches_the_floor_sessions_teachers_only(tmp_path, monkeypatch):
+    import covrl.trainer.imitation as imitation
+
+    built = []
+
+    class Recorded(imitation.RolloutTeacher):  # the real teacher, its lookahead written down
+        def __init__(self, width, height, privileged=False, from_memory=False, lookahead=1, pool=None):
+            super().__init__(width, height, privileged, from_memory, lookahead, pool)
+            built.append(self.planner.lookahead)
+
+    monkeypatch.setattr(imitation, "RolloutTeacher", Recorded)
+    imitation.run_imitation(steps=16, rounds=1, n_envs=4, epochs=1, seed=0, observation="local", sizes=[9, 12],
+                            floors=["rooms"], teacher_lookahead=2, floor_teacher_lookahead=1, out=tmp_path / "run", verbose=0)  # fmt: skip
+    assert built == [2, 2, 1, 1]  # the random 9 and 12, then the rooms of 9 and 12 (one step per environment)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--floors", "rooms"], "--floors needs --sizes"),
     (["--sizes", "9", "--floors", "rooms,hall"], "--floors 'hall'"),
