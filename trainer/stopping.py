@@ -5,15 +5,17 @@ The first signal raises :class:`KeyboardInterrupt` in the main thread; the train
 turns it into a checkpoint and a resume command. The signals after it are ignored, with one
 line on stderr, so that a second Ctrl-C cannot cut short the checkpoint being written or the
 simulator being stopped. Should the first :class:`KeyboardInterrupt` ever be swallowed on its
-way up (raised inside code that drops exceptions, such as a finalizer),
-:class:`StopRequestCallback` raises it again at the next step, so a run that was asked to stop
-does.
+way up (raised inside code that drops exceptions, such as a finalizer or a weak reference's
+callback), :class:`StopRequestCallback` raises it again at the next step, so a run that was asked
+to stop does; Python's "Exception ignored in ..." report of the swallowed one, a traceback the
+user did nothing to earn, is left out (:func:`_quiet_swallowed_stop`).
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import sys
 
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -29,8 +31,11 @@ def stop_on_signals() -> None:
 
     A signal ignored when the command started (SIGINT in a shell's background job) stays ignored.
     """
-    global _requested, _said_already_stopping
+    global _requested, _said_already_stopping, _report_unraisable
     _requested, _said_already_stopping = None, False
+    if sys.unraisablehook is not _quiet_swallowed_stop:
+        _report_unraisable = sys.unraisablehook
+        sys.unraisablehook = _quiet_swallowed_stop
     for signum in _STOP_SIGNALS:
         if signal.getsignal(signum) is not signal.SIG_IGN:
             signal.signal(signum, _interrupt)
@@ -65,6 +70,16 @@ def _interrupt(signum: int, frame: object) -> None:
         if signal.getsignal(other) is _interrupt:
             signal.signal(other, _already_stopping)
     raise KeyboardInterrupt(_requested)
+
+
+_report_unraisable = sys.__unraisablehook__
+
+
+def _quiet_swallowed_stop(unraisable: "sys.UnraisableHookArgs") -> None:
+    # The stop's own KeyboardInterrupt, dropped by a finalizer: raised again at the next step.
+    if isinstance(unraisable.exc_value, KeyboardInterrupt) and _requested is not None:
+        return
+    _report_unraisable(unraisable)
 
 
 def _already_stopping(signum: int, frame: object) -> None:
