@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -100,9 +101,13 @@ def test_the_dotted_set_of_the_imitate_help_is_accepted():
 
 @pytest.mark.parametrize("command", [("train", "--algo", "ppo", "--steps", "64"), ("eval", "--agent", "random", "--scenarios", "scenarios/open-100.jsonl")])
 def test_an_unreachable_simulator_is_exit_2_for_train_and_eval(command, tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    extra = ("--out", str(tmp_path / "run")) if command[0] == "train" else ()
-    result = covrl(*command, "--connect", endpoint, *extra, timeout=120)
+    # The port stays bound, not listening, for the whole test: no other test's simulator can take it
+    # (with a port only free a moment ago, one once did, and the trainer rightly trained on it).
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:
+        held.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{held.getsockname()[1]}"
+        extra = ("--out", str(tmp_path / "run")) if command[0] == "train" else ()
+        result = covrl(*command, "--connect", endpoint, *extra, timeout=120)
     assert result.returncode == 2, result.stderr
     assert "covrl sim serve --listen" in result.stderr
 
