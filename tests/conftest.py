@@ -24,6 +24,7 @@ Hooks
 
 from __future__ import annotations
 
+import contextlib
 import faulthandler
 import os
 import queue
@@ -71,6 +72,18 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def dead_endpoint() -> Iterator[str]:
+    """A loopback TCP endpoint nothing listens on, its port held bound until the block ends.
+
+    Unlike :func:`free_port`'s, no other test's process can take the port meanwhile (one once did,
+    and a trainer meant to find nothing there rightly connected to its simulator).
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:
+        held.bind(("127.0.0.1", 0))  # bound, never listening: connections are refused
+        yield f"tcp/127.0.0.1:{held.getsockname()[1]}"
 
 
 def unique_id(prefix: str = "test") -> str:

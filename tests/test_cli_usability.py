@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO_ROOT, covrl_in_process, free_port
+from conftest import REPO_ROOT, covrl_in_process, dead_endpoint, free_port
 from covrl import __version__
 from covrl.cli import build_parser
 from covrl.trainer.hyperparams import HyperparamError, resolve_hyperparams
@@ -101,12 +100,8 @@ def test_the_dotted_set_of_the_imitate_help_is_accepted():
 
 @pytest.mark.parametrize("command", [("train", "--algo", "ppo", "--steps", "64"), ("eval", "--agent", "random", "--scenarios", "scenarios/open-100.jsonl")])
 def test_an_unreachable_simulator_is_exit_2_for_train_and_eval(command, tmp_path):
-    # The port stays bound, not listening, for the whole test: no other test's simulator can take it
-    # (with a port only free a moment ago, one once did, and the trainer rightly trained on it).
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:
-        held.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{held.getsockname()[1]}"
-        extra = ("--out", str(tmp_path / "run")) if command[0] == "train" else ()
+    extra = ("--out", str(tmp_path / "run")) if command[0] == "train" else ()
+    with dead_endpoint() as endpoint:
         result = covrl(*command, "--connect", endpoint, *extra, timeout=120)
     assert result.returncode == 2, result.stderr
     assert "covrl sim serve --listen" in result.stderr
@@ -137,8 +132,8 @@ def test_ctrl_c_in_eval_is_one_line_and_exit_130_not_a_traceback():
 
 
 def test_sim_list_with_nothing_there_exits_1_and_suggests_the_endpoint_given():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    result = covrl("sim", "list", "--connect", endpoint, "--timeout", "0.5", timeout=60)
+    with dead_endpoint() as endpoint:
+        result = covrl("sim", "list", "--connect", endpoint, "--timeout", "0.5", timeout=60)
     assert result.returncode == 1
     assert f"covrl sim serve --listen {endpoint}" in result.stderr
 
