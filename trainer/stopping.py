@@ -24,6 +24,8 @@ _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 #: The name of the signal that asked the run to stop, once one did.
 _requested: str | None = None
 _said_already_stopping = False
+#: The unraisable hook in place before :func:`stop_on_signals`: every other dropped error goes to it.
+_report_unraisable = sys.__unraisablehook__
 
 
 def stop_on_signals() -> None:
@@ -70,9 +72,6 @@ def _interrupt(signum: int, frame: object) -> None:
         if signal.getsignal(other) is _interrupt:
             signal.signal(other, _already_stopping)
     raise KeyboardInterrupt(_requested)
-
-
-_report_unraisable = sys.__unraisablehook__
 
 
 def _quiet_swallowed_stop(unraisable: "sys.UnraisableHookArgs") -> None:
