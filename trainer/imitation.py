@@ -216,6 +216,7 @@ def run_imitation(
         for number, size in enumerate(sizes)
     ] or [env_kwargs]  # fmt: skip
     names = [str(size) for size in sizes]
+    lookaheads = [teacher_lookahead] * len(world_kwargs)  # each world's teacher, floors appended below
     floor_rng = np.random.default_rng(None if seed is None else [seed, 1])
     for kind in floors:
         for size in sizes:
@@ -225,6 +226,7 @@ def run_imitation(
                 raise UsageError(f"--floors {kind} --sizes {size}: {exc}") from None
             world_kwargs.append(env_settings(scenarios=layouts, observation=observation, seed=None if seed is None else seed + 1000 * len(names)))
             names.append(f"{kind}{size}")
+            lookaheads.append(floor_teacher_lookahead)
     env_kwargs = world_kwargs[0]
     start_from: dict[str, Any] = {}
     if init is not None:
@@ -287,11 +289,10 @@ def run_imitation(
         started_at = int(model.num_timesteps) if init is not None else 0
         settings["total_steps"] = started_at + steps
         pool = stack.enter_context(PlannerPool(teacher_processes)) if teacher_processes else None
-        # world_kwargs holds the random layouts' sessions (one per size) first, then the floors'.
         teachers = [
             RolloutTeacher(int(kwargs["width"]), int(kwargs["height"]), teacher_name == "privileged", observation == "local",
-                           teacher_lookahead if number < max(1, len(sizes)) else floor_teacher_lookahead, pool)
-            for number, kwargs in enumerate(world_kwargs)
+                           lookahead, pool)
+            for kwargs, lookahead in zip(world_kwargs, lookaheads)
         ]
         quantum = QUANTUM if observation == "local" else 1.0
         fit = _Fit(model.policy, learning_rate, batch_size, float(hyperparams.get("gamma", 0.99)), seed, quantum,
