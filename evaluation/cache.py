@@ -8,19 +8,23 @@ file named by a key that hashes everything the episodes depend on:
 - the agent: a classical agent's name and seed, or a model's file bytes and whether it takes its
   most likely action, and the row label;
 - the scenario file's bytes, the episode cap and the number of environments asked for;
-- the code that plays the episodes (:data:`CODE`: the rules, the simulator, the protocol, the
-  agents, the networks of the checkpoints and the evaluation loop, every byte of their Python
-  files) and the versions of the libraries that compute them (:data:`LIBRARIES`).
+- the code that plays the episodes (:func:`code_modules`: the rules, the simulator and the
+  protocol whole, the evaluation loop, the agents it builds and the networks of the checkpoints,
+  with every covrl module these import, directly or not; every byte of their Python files) and the
+  versions of the libraries that compute them (:data:`LIBRARIES`).
 
 So a change to any of these files makes every key new, and the next run evaluates everything again:
-the rule is conservative, never stale. Reports (tables, figures) are built from the episodes and are
-not in the key. A file that cannot be read back is reported and evaluated again, never trusted.
+the rule is conservative, never stale. Code that only training imports (the teacher's worker pool,
+the trainer's loops) is not in the key, so changing it costs no re-evaluation. Reports (tables,
+figures) are built from the episodes; their modules are in the key only where the evaluation loop
+imports them. A file that cannot be read back is reported and evaluated again, never trusted.
 """
 
 from __future__ import annotations
 
-import hashlib
+import ast
 import gzip
+import hashlib
 import importlib.metadata
 import importlib.util
 import json
@@ -33,12 +37,16 @@ from covrl.evaluation.episodes import Episode
 from covrl.evaluation.runner import Evaluation
 from covrl.rules.files import write_atomic
 
-#: The covrl code that decides an evaluation's episodes: packages, or single modules.
+#: Where the covrl code that decides an evaluation's episodes starts: packages (every module in them)
+#: or single modules. :func:`code_modules` adds every covrl module they import, directly or not: the
+#: simulator runs in its own process, so its package is listed whole; checkpoints name their
+#: network classes, so :mod:`covrl.trainer.networks` is listed too.
 CODE = (
     "covrl.rules",
     "covrl.sim_server",
     "covrl.protocol",
-    "covrl.agents",
+    "covrl.agents.batch",
+    "covrl.agents.checkpoints",
     "covrl.trainer.networks",
     "covrl.evaluation.runner",
     "covrl.evaluation.episodes",
@@ -61,25 +69,78 @@ def file_digest(path: str | Path) -> str:
     return digest.hexdigest()
 
 
-def _code_files(name: str) -> tuple[Path, list[Path]]:
-    """The folder of module or package ``name`` and its Python files (found without importing them)."""
+def _module_file(name: str) -> tuple[Path, bool]:
+    """The Python file of covrl module ``name`` (a package's ``__init__.py``) and whether it is a package."""
     spec = importlib.util.find_spec(name)
     if spec is None or spec.origin is None:
         raise ValueError(f"cannot find covrl module {name!r} to fingerprint the evaluation code")
-    if spec.submodule_search_locations:
-        root = Path(next(iter(spec.submodule_search_locations)))
-        return root, sorted(root.rglob("*.py"))
-    return Path(spec.origin).parent, [Path(spec.origin)]
+    return Path(spec.origin), bool(spec.submodule_search_locations)
+
+
+def _imported_modules(name: str, path: Path, is_package: bool) -> set[str]:
+    """The covrl modules that module ``name`` (file ``path``) imports anywhere in its code."""
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_bytes(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                package = name.split(".") if is_package else name.split(".")[:-1]
+                base = ".".join(package[: len(package) - node.level + 1])
+                module = f"{base}.{node.module}" if node.module else base
+            else:
+                module = node.module or ""
+            found.add(module)
+            # ``from covrl.agents import memory`` imports a module too
+            found.update(f"{module}.{alias.name}" for alias in node.names if _is_submodule(module, alias.name))
+    return {module for module in found if module == "covrl" or module.startswith("covrl.")}
+
+
+def _is_submodule(package: str, name: str) -> bool:
+    """Whether ``package.name`` is a covrl module (not a name defined in ``package``)."""
+    if not package.startswith("covrl"):
+        return False
+    path, is_package = _module_file(package)
+    return is_package and (
+        (path.parent / f"{name}.py").is_file() or (path.parent / name / "__init__.py").is_file()
+    )
+
+
+def code_modules() -> dict[str, Path]:
+    """The covrl modules that decide an evaluation's episodes, by name, with their files.
+
+    Every module of :data:`CODE`'s packages, :data:`CODE`'s single modules, and every covrl module
+    any of them imports, directly or not (found by reading their ``import`` statements, those inside
+    functions too; importing ``a.b.c`` runs ``a`` and ``a.b`` too, so they are in).
+    """
+    todo: list[str] = []
+    for name in CODE:
+        path, is_package = _module_file(name)
+        todo.append(name)
+        if is_package:
+            todo += [".".join((name, *f.relative_to(path.parent).with_suffix("").parts))
+                     for f in sorted(path.parent.rglob("*.py")) if f.name != "__init__.py"]  # fmt: skip
+            todo += [".".join((name, *f.parent.relative_to(path.parent).parts))
+                     for f in sorted(path.parent.rglob("*/__init__.py"))]  # fmt: skip
+    modules: dict[str, Path] = {}
+    while todo:
+        name = todo.pop()
+        if name in modules:
+            continue
+        path, is_package = _module_file(name)
+        modules[name] = path
+        parts = name.split(".")
+        todo += [".".join(parts[:i]) for i in range(1, len(parts))]
+        todo += sorted(_imported_modules(name, path, is_package))
+    return dict(sorted(modules.items()))
 
 
 def code_fingerprint() -> str:
-    """A hash of every file of :data:`CODE` and the versions of :data:`LIBRARIES` (missing ones as ``-``)."""
+    """A hash of the files of :func:`code_modules` and the versions of :data:`LIBRARIES` (missing ones as ``-``)."""
     digest = hashlib.sha256(f"format {FORMAT}\n".encode())
-    for name in CODE:
-        root, files = _code_files(name)
-        for path in files:
-            digest.update(f"{name}:{path.relative_to(root).as_posix()}\n".encode())
-            digest.update(path.read_bytes())
+    for name, path in code_modules().items():
+        digest.update(f"{name}\n".encode())
+        digest.update(path.read_bytes())
     for library in LIBRARIES:
         try:
             version = importlib.metadata.version(library)

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import gzip
+import json
+import subprocess
+import sys
 
 from conftest import REPO_ROOT
 from covrl.agents.batch import make_agent
-from covrl.evaluation.cache import EvaluationCache, code_fingerprint
+from covrl.evaluation.cache import EvaluationCache, code_fingerprint, code_modules
 from covrl.evaluation.runner import evaluate
 from covrl.rules.scenarios import read_scenarios, write_scenarios
 from covrl.sim_server.in_process import InProcessSession
@@ -57,3 +60,53 @@ def test_an_unreadable_file_is_reported_and_evaluated_again(tmp_path, capsys):
         assert cache.get(key) is None
         assert "ignoring the unreadable cache file" in capsys.readouterr().err
     assert cache.hits == 0 and cache.misses == 3
+
+
+_EVALUATE_AND_LIST_MODULES = """
+import json, sys
+from covrl.agents.batch import make_agent
+from covrl.evaluation.evaluate_cmd import load_model_agent, run_agents
+from covrl.rules.scenarios import read_scenarios
+scenarios = read_scenarios(sys.argv[1])[:2]
+agents = [make_agent("rollout"), load_model_agent(sys.argv[2], avoid_revisits=True), load_model_agent(sys.argv[3])]
+evaluations = run_agents(agents, scenarios, num_envs=2)
+assert all(len(e.episodes) == 2 for e in evaluations)
+print(json.dumps(sorted(name for name in sys.modules if name == "covrl" or name.startswith("covrl."))))
+"""
+
+
+def test_the_code_in_the_key_holds_every_module_an_evaluation_loads_and_not_the_training_only_ones():
+    # a fresh interpreter evaluates a planner, a size-free policy with the rule and an egocentric
+    # one whose checkpoint names the frontier-distance layer; the simulator's process runs
+    # covrl.sim_server, which the key holds whole
+    scenarios = REPO_ROOT / "scenarios" / "obstacles5-100.jsonl"
+    models = REPO_ROOT / "models"
+    out = subprocess.run(
+        [sys.executable, "-c", _EVALUATE_AND_LIST_MODULES, str(scenarios),
+         str(models / "local-floor-planner-lookahead2.zip"), str(models / "imitation-planner.zip")],
+        capture_output=True, text=True, timeout=300, check=True,
+    )  # fmt: skip
+    loaded = set(json.loads(out.stdout.strip().splitlines()[-1]))
+    modules = code_modules()
+    assert {"covrl.agents.revisits", "covrl.agents.local_window", "covrl.trainer.networks"} <= loaded
+    assert loaded <= set(modules), f"evaluation loads modules outside the key: {sorted(loaded - set(modules))}"
+    assert "covrl.sim_server.server" in modules and all(path.is_file() for path in modules.values())
+    # the teacher's worker pool and the training loops decide no episode of an evaluation
+    assert not {"covrl.agents.planner_pool", "covrl.trainer.imitation", "covrl.trainer.train"} & set(modules)
+
+
+def test_imports_are_read_in_every_form_covrl_could_write_them(tmp_path):
+    from covrl.evaluation.cache import _imported_modules
+
+    source = tmp_path / "probe.py"
+    source.write_text(
+        "import numpy\nimport covrl.rules.grid as grid\nfrom covrl.agents import memory, RobotMemory\n"
+        "from . import planners\nfrom .robot_map import RobotMap\nfrom ..rules import rays\n"
+        "def later():\n    from covrl.protocol.errors import ProtocolError\n"
+    )
+    # read as if it were covrl/agents/probe.py: relative imports resolve against covrl.agents
+    found = _imported_modules("covrl.agents.probe", source, is_package=False)
+    assert found == {
+        "covrl.rules.grid", "covrl.agents", "covrl.agents.memory", "covrl.agents.planners",
+        "covrl.agents.robot_map", "covrl.rules", "covrl.rules.rays", "covrl.protocol.errors",
+    }  # fmt: skip
