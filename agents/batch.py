@@ -164,7 +164,14 @@ class PolicyAgent(Agent):
         most likely move among those that lead where the robot has been least often; deterministic)
         instead of ``model.predict``. Needs a feed-forward policy over 4 moves whose observation is
         the paper's or one computed agent-side.
-    :raises ValueError: when ``avoid_revisits`` is asked of a policy it does not fit.
+    :param average_symmetries: score the moves by the policy's log-probabilities averaged over the
+        grid's eight rotations and reflections of each observation
+        (:func:`~covrl.agents.symmetries.symmetric_log_probs`), eight network passes in one batch;
+        the move is then the revisit rule's choice on these scores, or the most likely or a sampled
+        one of the moves the robot's memory allows. Needs a feed-forward policy of the ``local``
+        observation.
+    :raises ValueError: when ``avoid_revisits`` or ``average_symmetries`` is asked of a policy it
+        does not fit.
     """
 
     def __init__(
@@ -175,6 +182,7 @@ class PolicyAgent(Agent):
         deterministic: bool = False,
         seed: int | None = 0,
         avoid_revisits: bool = False,
+        average_symmetries: bool = False,
     ) -> None:
         from covrl.agents.memory import AGENT_SIDE_OBSERVATIONS
 
@@ -194,6 +202,9 @@ class PolicyAgent(Agent):
         self.avoid_revisits = avoid_revisits
         if avoid_revisits:
             _check_revisit_policy(model, self.policy_observation, self._agent_side)
+        self.average_symmetries = average_symmetries
+        if average_symmetries:
+            _check_symmetric_policy(model, self.policy_observation)
         self._revisits: Any = None  # a agents.revisits.RevisitAvoidance of the session's robots, when avoiding revisits
         self._state: Any = None
         self._starts = np.zeros(0, dtype=bool)
@@ -278,7 +289,15 @@ class PolicyAgent(Agent):
                 kwargs["action_masks"] = self.memory.action_mask()
         elif self._masked and "action_mask" in info:
             kwargs["action_masks"] = np.array(info["action_mask"], dtype=bool)  # decoded arrays are read-only
-        if self._revisits is not None:
+        if self.average_symmetries:
+            from covrl.agents.symmetries import symmetric_log_probs
+
+            scores = symmetric_log_probs(lambda views: _action_logits(self.model, views), obs)
+            if self._revisits is not None:
+                actions = self._revisits.choose(self.memory, scores)
+            else:
+                actions = _choose_move(scores, self.memory.action_mask(), self.deterministic)
+        elif self._revisits is not None:
             actions = self._revisits.choose(self.memory, _action_logits(self.model, obs))
         elif self._recurrent:
             actions, self._state = self.model.predict(obs, state=self._state, episode_start=self._starts, **kwargs)
@@ -294,23 +313,47 @@ class PolicyAgent(Agent):
             self._retired[index] = True
 
 
-def _check_revisit_policy(model: Any, observation: str, agent_side: bool) -> None:
-    """Refuse, naming why, a policy that :class:`~covrl.agents.revisits.RevisitAvoidance` cannot drive."""
+def _check_revisit_policy(
+    model: Any, observation: str, agent_side: bool, what: str = "avoiding revisits", option: str = "--avoid-revisits"
+) -> None:
+    """Refuse, naming why, a policy whose move scores :class:`~covrl.agents.revisits.RevisitAvoidance`
+    (or, as ``what`` / ``option`` say, another choice made on its logits) cannot use."""
     import gymnasium as gym
 
     if not agent_side:
         raise ValueError(
-            f"avoiding revisits needs the robot's memory, kept agent-side for the paper, egocentric and local "
-            f"observations; this policy observes {observation!r}: evaluate it without --avoid-revisits"
+            f"{what} needs the robot's memory, kept agent-side for the paper, egocentric and local "
+            f"observations; this policy observes {observation!r}: evaluate it without {option}"
         )
     distribution = getattr(getattr(model, "policy", None), "get_distribution", None)
     if getattr(model, "action_space", None) != gym.spaces.Discrete(4) or distribution is None:
         raise ValueError(
-            f"avoiding revisits needs an SB3 policy over the 4 moves, got {type(model).__name__} acting in "
-            f"{getattr(model, 'action_space', None)}: evaluate it without --avoid-revisits"
+            f"{what} needs an SB3 policy over the 4 moves, got {type(model).__name__} acting in "
+            f"{getattr(model, 'action_space', None)}: evaluate it without {option}"
         )
     if "lstm_states" in _parameters(distribution):  # sb3-contrib's RecurrentPPO
-        raise ValueError("avoiding revisits needs a feed-forward policy; this one is recurrent: evaluate it without --avoid-revisits")
+        raise ValueError(f"{what} needs a feed-forward policy; this one is recurrent: evaluate it without {option}")
+
+
+def _check_symmetric_policy(model: Any, observation: str) -> None:
+    """Refuse, naming why, a policy whose moves cannot be averaged over the grid's symmetries."""
+    what, option = "averaging over the grid's symmetries", "--average-symmetries"
+    if observation != "local":
+        raise ValueError(
+            f"{what} needs a policy of the 'local' observation (square crops centred on the robot); "
+            f"this one observes {observation!r}: evaluate it without {option}"
+        )
+    _check_revisit_policy(model, observation, True, what, option)
+
+
+def _choose_move(scores: np.ndarray, allowed: np.ndarray, deterministic: bool) -> np.ndarray:
+    """The most likely or a sampled move (torch's generator) of ``scores`` among the ``allowed`` ones."""
+    import torch
+
+    logits = torch.as_tensor(np.where(allowed | ~allowed.any(axis=1, keepdims=True), scores, -np.inf))
+    if deterministic:
+        return logits.argmax(dim=1).numpy()
+    return torch.distributions.Categorical(logits=logits).sample().numpy()
 
 
 def _action_logits(model: Any, obs: np.ndarray) -> np.ndarray:

@@ -60,6 +60,10 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
                         help="policies take their most likely move among those that lead where the robot has been least "
                         "often (cell and covered count, from its memory; never a move its rays show blocked): a rule on "
                         "top of the policy, deterministic")  # fmt: skip
+    parser.add_argument("--average-symmetries", action="store_true",
+                        help="policies of the local observation score each move by their log-probabilities averaged "
+                        "over the grid's 8 rotations and reflections of what the robot sees (8 network passes in one "
+                        "batch); with --avoid-revisits the rule chooses on these scores")  # fmt: skip
     parser.add_argument("--num-envs", type=int, default=64, metavar="N", help="the most scenarios played at once (default %(default)s; fewer when the simulator refuses that many on a large grid)")
     parser.add_argument("--max-steps", type=int, metavar="N", help="episode cap (default: the grid's, 500 steps per 81 cells rounded up: the paper's 500 on 9 x 9)")
     parser.add_argument("--initial-coverage", choices=("start", "window"), default="start", help="coverage at reset for built-in agents (default %(default)s, the paper's); policies use their training setting")
@@ -161,14 +165,21 @@ def _usage(message: str) -> int:
 
 def _build_agent(kind: str, value: str, args: argparse.Namespace, seed: int) -> Agent:
     """The agent of one ``--model`` or ``--agent``, drawing with ``seed``; its label names the seed under ``--repeat``."""
-    label = f"{value} (avoiding revisits)" if kind == "model" and args.avoid_revisits else value
+    label = value + (mode_suffix(args.avoid_revisits, args.average_symmetries) if kind == "model" else "")
     name = label if args.repeat == 1 else f"{label} {_SEED_TAG.format(seed)}"
     if kind == "agent":
         agent = make_agent(value, seed=seed)
         agent.initial_coverage = args.initial_coverage
         agent.name = name
         return agent
-    return load_model_agent(value, deterministic=args.deterministic, name=name, seed=seed, avoid_revisits=args.avoid_revisits)
+    return load_model_agent(value, deterministic=args.deterministic, name=name, seed=seed, avoid_revisits=args.avoid_revisits,
+                            average_symmetries=args.average_symmetries)  # fmt: skip
+
+
+def mode_suffix(avoid_revisits: bool, average_symmetries: bool) -> str:
+    """How a model's row label says it chooses its moves: `` (avoiding revisits, 8 symmetries)``, or nothing."""
+    modes = ["avoiding revisits"] * avoid_revisits + ["8 symmetries"] * average_symmetries
+    return f" ({', '.join(modes)})" if modes else ""
 
 
 #: How a row label names its seed under ``--repeat``, and the pattern that takes it off again.
@@ -193,12 +204,18 @@ def format_repeats(summaries: Sequence[Summary]) -> str:
 
 
 def load_model_agent(
-    path: str | Path, deterministic: bool = False, name: str | None = None, seed: int | None = 0, avoid_revisits: bool = False
+    path: str | Path,
+    deterministic: bool = False,
+    name: str | None = None,
+    seed: int | None = 0,
+    avoid_revisits: bool = False,
+    average_symmetries: bool = False,
 ) -> PolicyAgent:
     """A trained policy from a ``covrl train`` checkpoint, with the environment settings it carries.
 
     :param seed: seed of the sampled actions (see :class:`~covrl.agents.batch.PolicyAgent`).
     :param avoid_revisits: choose moves by the revisit rule (:mod:`covrl.agents.revisits`).
+    :param average_symmetries: score moves averaged over the grid's symmetries (:mod:`covrl.agents.symmetries`).
 
     :raises ValueError: when there is no checkpoint at ``path``, or the rule does not fit the policy.
     """
@@ -209,8 +226,9 @@ def load_model_agent(
 
     model, settings = load_policy(path, device="cpu")
     return PolicyAgent(
-        model, settings.get("env", {}), name=name or str(path), deterministic=deterministic, seed=seed, avoid_revisits=avoid_revisits
-    )
+        model, settings.get("env", {}), name=name or str(path), deterministic=deterministic, seed=seed,
+        avoid_revisits=avoid_revisits, average_symmetries=average_symmetries,
+    )  # fmt: skip
 
 
 @dataclass

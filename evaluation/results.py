@@ -40,6 +40,11 @@ MODES: dict[str, dict[str, bool]] = {
     "most likely action": {"deterministic": True},
     "avoiding revisits": {"avoid_revisits": True},
 }
+#: The rows of the models of the ``local`` observation besides :data:`MODES`: the grid's symmetries averaged.
+LOCAL_MODES: dict[str, dict[str, bool]] = {
+    "8 symmetries": {"average_symmetries": True},
+    "avoiding revisits, 8 symmetries": {"avoid_revisits": True, "average_symmetries": True},
+}
 
 
 @dataclass(frozen=True)
@@ -174,7 +179,8 @@ def _set_section(
     file: str, title: str, baselines: tuple[str, ...], models: list[ModelInfo], scenarios_dir: Path, out: Path,
     figures: Path, run: "_Run", strip: bool = False,
 ) -> tuple[str, dict[str, Summary]]:
-    """Evaluate the ``baselines`` and every model (in each of the :data:`MODES`) on one set.
+    """Evaluate the ``baselines`` and every model (in each of the :data:`MODES`, and of the
+    :data:`LOCAL_MODES` for models of the ``local`` observation) on one set.
 
     :param run: the simulator, the number of environments and the cache of the evaluations.
     :param strip: show the typical episode as a PNG strip of snapshots (for long episodes on large
@@ -188,7 +194,7 @@ def _set_section(
     agents = [_Planned(name, lambda name=name: make_agent(name), {"agent": name, "seed": 0}) for name in baselines]
     for model in models:
         digest = file_digest(model.path)
-        for mode, options in MODES.items():
+        for mode, options in (MODES | LOCAL_MODES if model.observation == "local" else MODES).items():
             label = f"{model.name} ({mode})"
             build = lambda path=model.path, options=options, label=label: load_model_agent(path, name=label, **options)  # noqa: E731
             agents.append(_Planned(label, build, {"model": digest, "seed": 0, **options}))

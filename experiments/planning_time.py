@@ -6,7 +6,7 @@ building its observations from the robots' memories; for a planner, updating its
 time is divided by the robot steps of the counted episodes::
 
     python -m experiments.planning_time --scenarios scenarios/grid32-obstacles123-50.jsonl \\
-        --num-envs 16 --max-steps 2000 --agent rollout --model models/local-planner.zip [--avoid-revisits]
+        --num-envs 16 --max-steps 2000 --agent rollout --model models/local-planner.zip [--avoid-revisits] [--average-symmetries]
 
 With ``--num-envs 1`` every call plans for one robot, so the figure is the agent's latency per
 move; with more environments a policy answers the whole batch in one call.
@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from covrl.agents.batch import Agent, make_agent
-from covrl.evaluation.evaluate_cmd import load_model_agent, read_scenarios, run_agents
+from covrl.evaluation.evaluate_cmd import load_model_agent, mode_suffix, read_scenarios, run_agents
 
 
 def timed(agent: Agent) -> Agent:
@@ -51,12 +51,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-steps", type=int, default=500, metavar="N", help="episode cap (default 500)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of sampled actions (default 0)")
     parser.add_argument("--avoid-revisits", action="store_true", help="models choose their moves avoiding revisits, as in covrl eval")
+    parser.add_argument("--average-symmetries", action="store_true", help="models score their moves over the grid's 8 symmetries, as in covrl eval")
     args = parser.parse_args(argv)
     if not args.agent and not args.model:
         parser.error("give at least one --agent or --model")
     agents = [timed(make_agent(name, seed=args.seed)) for name in args.agent]
-    label = " (avoiding revisits)" if args.avoid_revisits else ""
-    agents += [timed(load_model_agent(path, name=path + label, seed=args.seed, avoid_revisits=args.avoid_revisits)) for path in args.model]
+    label = mode_suffix(args.avoid_revisits, args.average_symmetries)
+    agents += [timed(load_model_agent(path, name=path + label, seed=args.seed, avoid_revisits=args.avoid_revisits,
+                                      average_symmetries=args.average_symmetries)) for path in args.model]  # fmt: skip
     scenarios = read_scenarios(args.scenarios)
     results = run_agents(agents, scenarios, num_envs=args.num_envs, max_steps=args.max_steps)
     print(f"{args.scenarios}: {len(scenarios)} scenarios, --num-envs {args.num_envs}, --max-steps {args.max_steps}")

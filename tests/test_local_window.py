@@ -14,7 +14,7 @@ from covrl.agents.checkpoints import read_settings
 from covrl.agents.memory import RobotMemory
 from covrl.rules.grid import MOVES
 from covrl.sim_server.in_process import InProcessSession
-from covrl.trainer.symmetries import local_symmetries as symmetries
+from covrl.agents.symmetries import local_symmetries as symmetries
 
 FINE_CELLS, COARSE_CELLS = FINE * FINE, COARSE * COARSE
 

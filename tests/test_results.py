@@ -41,6 +41,10 @@ def test_results_tables_for_every_set(tmp_path):
     _beyond_checks(text, beyond)
     for mode in ("sampled", "most likely action", "avoiding revisits"):  # every model in every mode, on every set
         assert text.count(f"| paper-ppo-500k ({mode}) |") == len(TABLE_SETS), mode
+    for mode in ("8 symmetries", "avoiding revisits, 8 symmetries"):  # the local observation's rows only
+        # each 9 x 9 set, the larger set's own table and the table of every larger set
+        assert text.count(f"| local-floor-planner ({mode}) |") == len(TABLE_SETS) + 2, mode
+        assert f"| paper-ppo-500k ({mode}) |" not in text, mode
     for table, (file, title) in TABLE_SETS.items():
         assert f"### {title} (`scenarios/{file}`)" in text
     for title in TRAINING_TITLES.values():

@@ -23,7 +23,7 @@ DAgger (Ross et al., 2011), one round after another:
 ``init`` starts from an earlier run's policy instead, every round played by the student.
 With ``symmetries`` (``local`` observation only), every state of a minibatch is shown turned or
 mirrored by one of the grid's eight symmetries drawn at random, its labels turned with it
-(:func:`covrl.trainer.symmetries.local_symmetries`): eight times the states for the price of one
+(:func:`covrl.agents.symmetries.local_symmetries`): eight times the states for the price of one
 teacher call. The rollout planner's tie-break orders are not all symmetric, so on the turned map
 the planner itself might rate other moves best: the labels are its best moves on the map it saw.
 With ``sizes``, every round plays one session per grid size (random obstacles), and with
@@ -61,7 +61,7 @@ from covrl.agents.torch_settings import configure_torch
 from covrl.trainer.errors import TrainingStopped, UsageError
 from covrl.trainer.simulators import Endpoints, open_simulators
 from covrl.trainer.stopping import raise_if_stop_requested
-from covrl.trainer.symmetries import local_symmetries
+from covrl.agents.symmetries import local_symmetries
 from covrl.trainer.teacher import TEACHERS, RolloutTeacher
 from covrl.trainer.train import check_not_env_settings, default_run_dir, load_on, make_run_dir
 

@@ -1,10 +1,14 @@
 """The grid's eight symmetries (rotations and reflections) as they act on ``local`` observations and moves.
 
 An imitation learner can see every labelled state in all eight orientations for the price of one
-teacher call (``covrl imitate --symmetries``). Training only: nothing here decides an episode.
+teacher call (``covrl imitate --symmetries``), and a trained policy can score its moves in all
+eight at once (:func:`symmetric_log_probs`, ``covrl eval --average-symmetries``): the average of
+eight slightly different opinions of the same state, the same whichever way the map is turned.
 """
 
 from __future__ import annotations
+
+from typing import Callable
 
 import numpy as np
 
@@ -38,3 +42,29 @@ def local_symmetries() -> tuple[np.ndarray, np.ndarray]:
                 indices.append(np.concatenate([f.reshape(-1), c.reshape(-1)]))
                 actions.append(a)
     return np.stack(indices), np.stack(actions)
+
+
+def symmetric_log_probs(log_probs: Callable[[np.ndarray], np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """A policy's log-probabilities of the 4 moves, averaged over the eight symmetries of each observation.
+
+    Each ``local`` observation is turned and mirrored the eight ways of :func:`local_symmetries`, the
+    policy scores all of them in one batch, and each move's score is the mean of the scores the
+    eight views gave to it (the move ``action[g, a]`` of the original is the move ``a`` of view
+    ``g``). The result is equivariant whatever the network: the averaged scores of a turned map are
+    the turned averaged scores of the original.
+
+    :param log_probs: the policy's ``(k, 4)`` log-probabilities of a ``(k, LOCAL_SIZE)`` batch.
+    :param obs: ``(n, LOCAL_SIZE)`` observations.
+    :return: ``(n, 4)`` float64 mean log-probabilities (not normalised).
+    """
+    index, action = _SYMMETRIES
+    obs = np.asarray(obs)
+    n = len(obs)
+    scores = np.asarray(log_probs(np.concatenate([obs[:, index[g]] for g in range(len(index))])), dtype=np.float64)
+    averaged = np.zeros((n, 4))
+    for g in range(len(index)):
+        averaged[:, action[g]] += scores[g * n : (g + 1) * n]
+    return averaged / len(index)
+
+
+_SYMMETRIES = local_symmetries()
