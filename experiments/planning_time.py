@@ -1,7 +1,7 @@
 """Planning time per robot step: how long each agent takes to choose its moves in ``covrl eval``.
 
 Runs the agents as ``covrl eval`` does (one session each on a local simulator, one episode per
-scenario) and times every call of the agent's ``act`` (which, for a learned policy, includes
+scenario, torch on one thread) and times every call of the agent's ``act`` (which, for a learned policy, includes
 building its observations from the robots' memories; for a planner, updating its maps). The
 time is divided by the robot steps of the counted episodes::
 
@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from covrl.agents.batch import Agent, make_agent
+from covrl.agents.torch_settings import configure_torch
 from covrl.evaluation.evaluate_cmd import load_model_agent, mode_suffix, read_scenarios, run_agents
 
 
@@ -55,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.agent and not args.model:
         parser.error("give at least one --agent or --model")
+    configure_torch()  # one thread, as covrl eval runs its policies
     agents = [timed(make_agent(name, seed=args.seed)) for name in args.agent]
     label = mode_suffix(args.avoid_revisits, args.average_symmetries)
     agents += [timed(load_model_agent(path, name=path + label, seed=args.seed, avoid_revisits=args.avoid_revisits,
