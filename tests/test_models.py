@@ -88,3 +88,15 @@ def test_the_lookahead_floor_planner_with_the_revisit_rule_covers_random_16_by_1
     assert all(e.success and not e.collided for e in episodes)
     planner = evaluate(lambda s: InProcessSession(**s), make_agent("rollout"), scenarios, num_envs=8).episodes
     assert sum(e.steps for e in episodes) <= 1.05 * sum(e.steps for e in planner)
+
+
+def test_the_floor_planner_scored_over_the_symmetries_with_the_revisit_rule_is_no_slower_than_rollout_on_16_by_16():
+    # models/README.md: with the revisit rule and the moves scored over the grid's eight symmetries,
+    # 100% / 94.08 steps over the 100 layouts of 16 x 16 with 16 obstacles (0.999x rollout's 94.16;
+    # 98.51 with the rule alone). On the first 8, played together, 733 steps in all against rollout's 748.
+    scenarios = read_scenarios(REPO_ROOT / "scenarios" / "grid16-obstacles16-100.jsonl")[:8]
+    agent = load_model_agent(REPO_ROOT / "models" / "local-floor-planner.zip", avoid_revisits=True, average_symmetries=True)
+    episodes = evaluate(lambda s: InProcessSession(**s), agent, scenarios, num_envs=8).episodes
+    assert all(e.success and not e.collided for e in episodes)
+    planner = evaluate(lambda s: InProcessSession(**s), make_agent("rollout"), scenarios, num_envs=8).episodes
+    assert sum(e.steps for e in episodes) <= sum(e.steps for e in planner)
