@@ -28,28 +28,34 @@ class SuspensionWatch:
         self._clock = clock
         self._lock = threading.Lock()
         self._gaps: list[tuple[float, float]] = []  # (when it resumed, seconds it did not run)
+        self._last_tick = clock()
         self._thread = threading.Thread(target=self._watch, name="covrl-suspension-watch", daemon=True)
         self._thread.start()
 
     def _watch(self) -> None:
-        last = self._clock()
         while True:
             time.sleep(TICK_SECONDS)
-            now = self._clock()
-            gap = now - last - TICK_SECONDS
-            if gap >= SUSPENDED_GAP_SECONDS:
-                with self._lock:
+            with self._lock:
+                now = self._clock()
+                gap = now - self._last_tick - TICK_SECONDS
+                if gap >= SUSPENDED_GAP_SECONDS:
                     self._gaps = [g for g in self._gaps if now - g[0] < 600.0] + [(now, gap)]
-            last = now
+                self._last_tick = now
 
     def suspended_within(self, seconds: float) -> float | None:
         """How long this process was suspended, if it resumed from a suspension in the last ``seconds``.
 
+        A suspension that ended so recently that the watch's own thread has not woken since counts
+        too: after SIGCONT the caller's thread may well run before the watch's.
+
         :return: the longest such suspension in seconds, or None
         """
-        now = self._clock()
         with self._lock:
+            now = self._clock()
             recent = [gap for when, gap in self._gaps if now - when <= seconds]
+            pending = now - self._last_tick - TICK_SECONDS
+        if pending >= SUSPENDED_GAP_SECONDS:
+            recent.append(pending)
         return max(recent) if recent else None
 
 

@@ -19,6 +19,7 @@ import pytest
 from conftest import REPO_ROOT, SimProcess, free_port, unique_id
 from covrl.protocol.client import RemoteSession, SimClient, discover_simulators
 from covrl.protocol.errors import ProtocolError, RequestTimeout, SimulatorLost, SimulatorUnreachable
+from covrl.protocol.suspension import TICK_SECONDS, SuspensionWatch
 from covrl.protocol.transport import open_zenoh
 from covrl.protocol.version import PROTOCOL_VERSION
 
@@ -300,6 +301,15 @@ def _answers(client: SimClient) -> bool:
         return True
     except RequestTimeout:
         return False
+
+
+def test_a_suspension_counts_before_the_watch_thread_has_woken_again():
+    """After SIGCONT the caller may ask before the watch's own thread has run: the gap still counts."""
+    now = [100.0]
+    watch = SuspensionWatch(clock=lambda: now[0])
+    assert watch.suspended_within(5.0) is None
+    now[0] += 4.0  # the process "did not run" for 4 s; the watch thread sleeps its tick (0.25 s real)
+    assert watch.suspended_within(5.0) == pytest.approx(4.0 - TICK_SECONDS)
 
 
 SUSPENDED_CLIENT = """
