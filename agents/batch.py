@@ -27,6 +27,7 @@ import numpy as np
 from covrl.rules.bitgrid import bit_grid
 from covrl.agents.planners import PLANNERS
 from covrl.agents.robot_map import RobotMap
+from covrl.agents.symmetries import symmetric_log_probs
 from covrl.rules.observation import PAPER_RAYS, PAPER_SIZE
 
 
@@ -276,8 +277,8 @@ class PolicyAgent(Agent):
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         """Record the last step in the robots' memories (episodes that just began already are), then
-        ``model.predict`` on the batch, or, when avoiding revisits, the policy's logits and the revisit rule."""
-        kwargs: dict[str, Any] = {"deterministic": self.deterministic}
+        choose: on the symmetry-averaged scores, by the revisit rule on the policy's logits, or by
+        ``model.predict`` on the batch."""
         if self.memory is not None:
             # Retired robots keep the memory of their last counted episode: their moves do not count.
             going = np.flatnonzero(~self._fresh & ~self._retired)
@@ -285,13 +286,7 @@ class PolicyAgent(Agent):
             self._fresh[:] = False
             if self.policy_observation != "paper":
                 obs = self.memory.observe(self.policy_observation)
-            if self._masked:
-                kwargs["action_masks"] = self.memory.action_mask()
-        elif self._masked and "action_mask" in info:
-            kwargs["action_masks"] = np.array(info["action_mask"], dtype=bool)  # decoded arrays are read-only
         if self.average_symmetries:
-            from covrl.agents.symmetries import symmetric_log_probs
-
             scores = symmetric_log_probs(lambda views: _action_logits(self.model, views), obs)
             if self._revisits is not None:
                 actions = self._revisits.choose(self.memory, scores)
@@ -299,13 +294,25 @@ class PolicyAgent(Agent):
                 actions = _choose_move(scores, self.memory.action_mask(), self.deterministic)
         elif self._revisits is not None:
             actions = self._revisits.choose(self.memory, _action_logits(self.model, obs))
-        elif self._recurrent:
-            actions, self._state = self.model.predict(obs, state=self._state, episode_start=self._starts, **kwargs)
         else:
-            actions, _ = self.model.predict(obs, **kwargs)
+            actions = self._predict(obs, info)
         self._starts[:] = False
         self._last = np.asarray(actions, dtype=np.int64).reshape(-1)
         return self._last
+
+    def _predict(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        """``model.predict`` on the batch, with the recurrent state of a recurrent policy and the
+        action masks of a masked one (the robots' memories', else the simulator's ``action_mask``)."""
+        kwargs: dict[str, Any] = {"deterministic": self.deterministic}
+        if self._masked and self.memory is not None:
+            kwargs["action_masks"] = self.memory.action_mask()
+        elif self._masked and "action_mask" in info:
+            kwargs["action_masks"] = np.array(info["action_mask"], dtype=bool)  # decoded arrays are read-only
+        if self._recurrent:
+            actions, self._state = self.model.predict(obs, state=self._state, episode_start=self._starts, **kwargs)
+        else:
+            actions, _ = self.model.predict(obs, **kwargs)
+        return actions
 
     def retire(self, index: np.ndarray) -> None:
         """Environments ``index`` play nothing that counts: their memories are no longer updated."""

@@ -217,7 +217,8 @@ def load_model_agent(
     :param avoid_revisits: choose moves by the revisit rule (:mod:`covrl.agents.revisits`).
     :param average_symmetries: score moves averaged over the grid's symmetries (:mod:`covrl.agents.symmetries`).
 
-    :raises ValueError: when there is no checkpoint at ``path``, or the rule does not fit the policy.
+    :raises ValueError: when there is no checkpoint at ``path``, or the revisit rule or the symmetry
+        averaging does not fit the policy.
     """
     path = Path(path)
     if not path.is_file():
