@@ -53,7 +53,11 @@ def read_json_lines(path: str | os.PathLike, parse: Callable[[Any], T], errors: 
             if not line.strip():
                 continue
             try:
-                items.append(parse(json.loads(line)))
-            except (json.JSONDecodeError, *errors) as exc:
+                decoded = json.loads(line)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{path}:{number}: not a JSON line ({exc}); a JSON Lines file holds one JSON value per line") from None
+            try:
+                items.append(parse(decoded))
+            except errors as exc:
                 raise ValueError(f"{path}:{number}: {exc}") from None
     return items

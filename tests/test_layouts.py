@@ -102,3 +102,10 @@ def test_too_many_obstacles_is_a_clear_error():
     with pytest.raises(ValueError, match="obstacles must be in 0..7"):
         random_layout(np.random.default_rng(0), 3, 3, 8)
     assert Scenario.from_dict({"width": 3, "height": 3, "start": [1, 1]}).obstacles == ()
+
+
+def test_a_file_that_is_not_json_lines_says_so_with_file_and_line(tmp_path):
+    path = tmp_path / "notes.jsonl"
+    path.write_text('{"width": 9, "height": 9, "start": [0, 0]}\n# Shipped models\n')
+    with pytest.raises(ValueError, match=r"notes.jsonl:2: not a JSON line .*one JSON value per line"):
+        read_scenarios(path)
